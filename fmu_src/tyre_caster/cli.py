@@ -1,0 +1,80 @@
+"""Command line: ``tyre-caster critical-speed`` and ``tyre-caster simulate``."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from .linear import critical_speeds
+from .parameters import DAMPING_OPTIONS, ParameterError, TyreParameters
+from .plant import PlantError
+from .simulate import simulate
+
+
+def _params(args: argparse.Namespace, **extra: float) -> TyreParameters:
+    return TyreParameters(damping=args.damping, n_patch=args.n_patch, **extra)
+
+
+def _critical(args: argparse.Namespace) -> int:
+    p = _params(args)
+    crossings = critical_speeds(p, V_min=args.V_min, V_max=args.V_max)
+    first = next((c for c in crossings if c.loses_stability), None)
+    if first is None:
+        print(f"no loss of stability in [{args.V_min}, {args.V_max}] m/s", file=sys.stderr)
+        return 1
+    if args.json:
+        doc = {"V_cr": first.V_cr, "omega": first.omega, "damping_option": p.damping,
+               "frequency_Hz": first.omega / (2 * np.pi),
+               "boundaries": [c.as_dict() for c in crossings]}
+        print(json.dumps(doc, indent=2, default=float))
+    else:
+        print(f"damping option: {p.damping}")
+        for c in crossings:
+            kind = "loses" if c.loses_stability else "regains"
+            print(f"V = {c.V_cr:.6f} m/s  omega = {c.omega:.6f} rad/s ({c.omega / 2 / np.pi:.4f} Hz): "
+                  f"rectilinear motion {kind} stability")
+    return 0
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    p = _params(args, V=args.V)
+    run = simulate(p, args.T, psi0=args.psi0, Omega0=args.Omega0, dt=args.dt)
+    run.to_csv(args.out)
+    per = run.periods
+    if per.amplitude.size:
+        print(f"{per.amplitude.size} periods; last: amplitude {np.degrees(per.amplitude[-1]):.4f} deg, "
+              f"frequency {per.omega[-1] / 2 / np.pi:.4f} Hz; written {args.out}")
+    else:
+        print(f"no whole period in the record; final |psi| = {abs(run.data['psi'][-1]):.3e} rad; written {args.out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="tyre-caster", description=__doc__)
+    ap.add_argument("--damping", default="material", choices=DAMPING_OPTIONS,
+                    help="relaxation-zone damping option (model.md section 8)")
+    ap.add_argument("--n-patch", type=int, default=TyreParameters.n_patch, help="steps per patch transit")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("critical-speed", help="linear stability boundary of the rectilinear motion")
+    c.add_argument("--json", action="store_true")
+    c.add_argument("--V-min", type=float, default=0.2)
+    c.add_argument("--V-max", type=float, default=12.0)
+    s = sub.add_parser("simulate", help="open-loop run from an initial yaw angle/rate (zero history)")
+    s.add_argument("--V", type=float, required=True, help="towing speed [m/s]")
+    s.add_argument("--psi0", type=float, default=0.0, help="initial yaw angle [rad]")
+    s.add_argument("--Omega0", type=float, default=0.0, help="initial yaw rate [rad/s]")
+    s.add_argument("--T", type=float, required=True, help="duration [s]")
+    s.add_argument("--dt", type=float, default=0.002, help="output interval [s]")
+    s.add_argument("--out", required=True, help="CSV file")
+    args = ap.parse_args(argv)
+    try:
+        return _critical(args) if args.cmd == "critical-speed" else _simulate(args)
+    except (ParameterError, PlantError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""Dynamics: linear stability by two methods, nonlinear decay/growth, bistability, convergence, steps."""
+import math
+
+import numpy as np
+import pytest
+
+from tyre_caster import ParameterError, TyreCasterPlant, TyreParameters
+from tyre_caster.linear import characteristic_function, critical_speed, spectral_abscissa
+from tyre_caster.simulate import simulate
+
+P = TyreParameters()
+
+
+@pytest.fixture(scope="module")
+def v_cr():
+    return critical_speed(P)
+
+
+@pytest.mark.parametrize("damping", ["material", "edge", "none"])
+def test_critical_speed_two_independent_methods_agree(damping):
+    p = P.with_(damping=damping)
+    a = critical_speed(p, method="characteristic")
+    b = critical_speed(p, method="spectral")
+    assert a.V_cr == pytest.approx(b.V_cr, rel=1e-3)
+    assert a.omega == pytest.approx(b.omega, rel=1e-3)
+    assert 1.7 < a.V_cr < 2.1  # the seed: "V ~ 1.9 m/s"
+
+
+def test_spectral_discretisation_is_converged_and_matches_characteristic_roots(v_cr):
+    p = P.with_(V=1.5)
+    lam = spectral_abscissa(p, 40)
+    assert spectral_abscissa(p, 60) == pytest.approx(lam, rel=1e-8)
+    assert abs(characteristic_function(lam, p)) < 1e-6 * abs(p.J_A * lam**2)
+
+
+@pytest.mark.parametrize("factor, grows", [(0.97, False), (1.03, True)])
+def test_nonlinear_model_decays_below_and_grows_above_v_cr(v_cr, factor, grows):
+    run = simulate(P.with_(V=factor * v_cr.V_cr), T=6.0, psi0=1e-4)
+    early = np.abs(run.data["psi"][:500]).max()
+    late = np.abs(run.data["psi"][-500:]).max()
+    assert (late > early) == grows
+    assert not np.any(run.data["full_sliding"])
+
+
+def test_nonlinear_growth_rate_matches_linear_rate(v_cr):
+    """Small-amplitude envelope growth at 1.03 V_cr equals Re(lambda) of the linear model."""
+    p = P.with_(V=1.03 * v_cr.V_cr)
+    lam = spectral_abscissa(p)
+    run = simulate(p, T=6.0, psi0=1e-5)
+    per = run.periods
+    sel = per.t_start > 2.0
+    rate = np.polyfit(per.t_start[sel], np.log(per.amplitude[sel]), 1)[0]
+    assert rate == pytest.approx(lam.real, rel=0.1)
+    assert np.mean(per.omega[sel]) == pytest.approx(abs(lam.imag), rel=0.01)
+
+
+def _settled_amplitude(p, T=25.0, Omega0=18.0):
+    run = simulate(p, T=T, Omega0=Omega0)
+    return float(np.mean(run.periods.amplitude[-15:])), run
+
+
+def test_bistability_below_v_cr_and_fold():
+    V = 1.5
+    small = simulate(P.with_(V=V), T=8.0, Omega0=0.5)
+    assert np.abs(small.data["psi"][-500:]).max() < 0.2 * np.abs(small.data["psi"]).max()
+    A, run = _settled_amplitude(P.with_(V=V))
+    assert math.radians(10) < A < math.radians(60)
+    # the same large excitation decays well below the fold
+    A_low, _ = _settled_amplitude(P.with_(V=1.0), T=10.0)
+    assert A_low < math.radians(0.5)
+
+
+def test_stable_amplitude_converged_when_step_halved():
+    p = P.with_(V=1.5)
+    A1, _ = _settled_amplitude(p)
+    A2, _ = _settled_amplitude(p.with_(n_patch=2 * p.n_patch))
+    assert A1 == pytest.approx(A2, rel=0.01)
+
+
+def test_small_cycle_never_declares_full_sliding(v_cr):
+    """0.01 deg oscillation near V_cr: sliding regions exist but are tiny; no false full sliding."""
+    run = simulate(P.with_(V=0.99 * v_cr.V_cr), T=3.0, psi0=math.radians(0.01))
+    assert not np.any(run.data["full_sliding"])
+    moving = np.abs(run.data["psi"]) > 1e-7
+    assert np.all(np.isfinite(run.data["x_R"][moving]))
+
+
+def test_variable_steps_match_constant_steps_within_integration_error():
+    p = P.with_(V=1.6)
+    h = p.step
+    T = 0.6
+
+    def run(steps, params=p):
+        pl = TyreCasterPlant(params, Omega0=18.0)
+        ts, ps = [], []
+        for dt in steps:
+            pl.step(dt)
+            ts.append(pl.time)
+            ps.append(pl.psi)
+        return np.array(ts), np.array(ps)
+
+    n = int(T / h)
+    t_c, psi_c = run([h] * n)
+    t_f, psi_f = run([h / 2] * (2 * n), p.with_(n_patch=2 * p.n_patch))
+    mixed = [0.37 * h, 1.0 * h, 0.63 * h] * n
+    t_m, psi_m = run(mixed[: int(np.searchsorted(np.cumsum(mixed), T))])
+    psi_m_i = np.interp(t_c, t_m, psi_m)
+    psi_f_i = np.interp(t_c, t_f, psi_f)
+    sel = t_c < t_m[-1]
+    err_const = np.max(np.abs(psi_c - psi_f_i)[sel])
+    err_mixed = np.max(np.abs(psi_m_i - psi_f_i)[sel])
+    assert err_const > 0
+    assert err_mixed < 3 * err_const + 1e-6
+
+
+@pytest.mark.parametrize("name, value", [("V", 0.0), ("V", -1.0), ("a", 0.0), ("k", -1.0), ("sigma", 0.0),
+                                         ("J_A", 0.0), ("F_z", -600.0), ("mu", 0.0), ("mu_0", 0.5),
+                                         ("b", -0.1), ("b_t", -1.0), ("V", float("nan")),
+                                         ("l", float("inf")), ("damping", "viscous")])
+def test_bad_parameters_name_the_parameter(name, value):
+    with pytest.raises(ParameterError, match=name):
+        TyreParameters(**{name: value})
+
+
+def test_bad_step_and_input_are_rejected():
+    pl = TyreCasterPlant(P)
+    with pytest.raises(ParameterError, match="dt"):
+        pl.step(0.0)
+    with pytest.raises(ParameterError, match="M_ctrl"):
+        pl.step(0.01, M_ctrl=float("nan"))
+    with pytest.raises(ParameterError, match="psi0"):
+        TyreCasterPlant(P, psi0=float("nan"))
