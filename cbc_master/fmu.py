@@ -1,0 +1,178 @@
+"""A plant FMU opened through fmpy: names, capabilities, one instance, captured log messages.
+
+Why a class of its own: everything the master does to a plant goes through this boundary, so it
+is the one place that knows fmpy. Variables are looked up by name (never by value reference),
+capability flags are read from the model description, and every FMI failure becomes a
+:class:`FMUStepError` carrying the FMU's own log messages.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fmpy import extract, read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+from fmpy import calloc, free
+from fmpy.logging import addLoggerProxy
+
+
+class FMUStepError(RuntimeError):
+    """An FMI call returned a non-OK status; ``log`` holds the FMU's messages."""
+
+    def __init__(self, message: str, log: list[str]):
+        super().__init__(message + ("\n  FMU log: " + "\n  FMU log: ".join(log[-5:]) if log else ""))
+        self.log = list(log)
+
+
+def extract_cached(fmu_path: str | Path, cache_root: str | Path | None = None) -> Path:
+    """Extract an FMU once into a folder keyed by its content hash.
+
+    Why: a stable extraction folder lets a compiled plant (numba, ...) keep its cache between
+    processes and runs, and workers of a pool share one copy.
+    """
+    fmu_path = Path(fmu_path)
+    digest = hashlib.sha256(fmu_path.read_bytes()).hexdigest()[:16]
+    root = Path(cache_root or os.environ.get("SHIMMY_FMU_CACHE", Path.home() / ".cache" / "shimmy-cbc" / "fmu"))
+    target = root / f"{fmu_path.stem}-{digest}"
+    if not (target / "modelDescription.xml").exists():
+        tmp = root / f".{target.name}.{os.getpid()}"
+        extract(str(fmu_path), str(tmp))
+        try:
+            tmp.rename(target)
+        except OSError:  # another process won the race
+            pass
+    return target
+
+
+@dataclass
+class Capabilities:
+    can_get_set_state: bool
+    can_serialize_state: bool
+    can_handle_variable_step: bool
+
+
+@dataclass
+class PlantFMU:
+    """One co-simulation instance of a plant FMU (FMI 2.0)."""
+
+    path: Path
+    unzip_dir: Path | None = None
+    instance_name: str = "plant"
+    log: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+        self.md = read_model_description(str(self.path))
+        if self.md.coSimulation is None:
+            raise ValueError(f"{self.path}: not a co-simulation FMU")
+        self.variables = {v.name: v for v in self.md.modelVariables}
+        cs = self.md.coSimulation
+        self.capabilities = Capabilities(bool(cs.canGetAndSetFMUstate), bool(cs.canSerializeFMUstate),
+                                         bool(cs.canHandleVariableCommunicationStepSize))
+        self.unzip_dir = Path(self.unzip_dir) if self.unzip_dir else extract_cached(self.path)
+        self._slave: FMU2Slave | None = None
+        self.time = 0.0
+
+    # ---- life cycle -----------------------------------------------------------------------------
+    def _logger(self, env, instance, status, category, message) -> None:
+        self.log.append(f"[{status}] {category.decode(errors='replace')}: {message.decode(errors='replace')}")
+
+    def _call(self, what: str, fn, *args):
+        try:
+            return fn(*args)
+        except FMICallException as e:
+            raise FMUStepError(f"{what} failed at t={self.time:.6g} s: {e}", self.log) from None
+
+    def instantiate(self, parameters: dict[str, float | int | bool] | None = None, start_time: float = 0.0) -> None:
+        """Instantiate, set start parameters, initialise."""
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(self._logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(ctypes.byref(cb))
+        self._callbacks = cb
+        self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzip_dir),
+                                modelIdentifier=self.md.coSimulation.modelIdentifier,
+                                instanceName=self.instance_name)
+        self._slave.instantiate(callbacks=cb, loggingOn=True)
+        self._call("setupExperiment", self._slave.setupExperiment, None, start_time)
+        self._call("enterInitializationMode", self._slave.enterInitializationMode)
+        if parameters:
+            self.set(parameters)
+        self._call("exitInitializationMode", self._slave.exitInitializationMode)
+        self.time = start_time
+        if any("[3]" in m or "[4]" in m for m in self.log):
+            raise FMUStepError("initialisation reported an error", self.log)
+
+    def close(self) -> None:
+        if self._slave is not None:
+            try:
+                self._slave.terminate()
+            except FMICallException:
+                pass
+            self._slave.freeInstance()
+            self._slave = None
+
+    def __enter__(self) -> "PlantFMU":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- values ---------------------------------------------------------------------------------
+    def vr(self, name: str) -> int:
+        return self.variables[name].valueReference
+
+    def set(self, values: dict[str, float | int | bool]) -> None:
+        for name, value in values.items():
+            v = self.variables[name]
+            if v.type == "Real":
+                self._call(f"setReal({name})", self._slave.setReal, [v.valueReference], [float(value)])
+            elif v.type in ("Integer", "Enumeration"):
+                self._call(f"setInteger({name})", self._slave.setInteger, [v.valueReference], [int(value)])
+            elif v.type == "Boolean":
+                self._call(f"setBoolean({name})", self._slave.setBoolean, [v.valueReference], [bool(value)])
+            else:
+                raise TypeError(f"variable {name}: type {v.type} not supported")
+
+    def get_reals(self, vrs: list[int]) -> list[float]:
+        return self._call("getReal", self._slave.getReal, vrs)
+
+    def get(self, name: str) -> float | int | bool:
+        v = self.variables[name]
+        getter = {"Real": self._slave.getReal, "Integer": self._slave.getInteger,
+                  "Boolean": self._slave.getBoolean}[v.type]
+        return self._call(f"get({name})", getter, [v.valueReference])[0]
+
+    def set_reals(self, vrs: list[int], values: list[float]) -> None:
+        self._call("setReal", self._slave.setReal, vrs, values)
+
+    def do_step(self, dt: float) -> None:
+        self._call("doStep", self._slave.doStep, self.time, dt)
+        self.time += dt
+
+    # ---- state ----------------------------------------------------------------------------------
+    def get_state(self):
+        """Opaque FMU state with the current time; only when the FMU declares the capability."""
+        if not self.capabilities.can_get_set_state:
+            raise RuntimeError(f"{self.path.name} does not declare canGetAndSetFMUstate")
+        return (self._call("getFMUstate", self._slave.getFMUstate), self.time)
+
+    def set_state(self, state) -> None:
+        self._call("setFMUstate", self._slave.setFMUstate, state[0])
+        self.time = state[1]
+
+    def free_state(self, state) -> None:
+        self._call("freeFMUstate", self._slave.freeFMUstate, state[0])
+
+    def serialize_state(self, state) -> bytes:
+        return bytes(self._call("serializeFMUstate", self._slave.serializeFMUstate, state[0]))
+
+    def deserialize_state(self, data: bytes, time: float):
+        """State from serialize_state's bytes; the caller supplies the time it was taken at."""
+        return (self._call("deSerializeFMUstate", self._slave.deSerializeFMUstate, data), float(time))

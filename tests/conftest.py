@@ -1,0 +1,17 @@
+"""Shared fixtures: the tyre FMU is built once per test session from the current sources."""
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def tyre_fmu(tmp_path_factory) -> Path:
+    sys.path.insert(0, str(ROOT))
+    try:
+        import build_fmu
+    finally:
+        sys.path.remove(str(ROOT))
+    return build_fmu.build(tmp_path_factory.mktemp("fmu"))
