@@ -115,7 +115,9 @@ class PlantFMU:
                 self._slave.terminate()
             except FMICallException:
                 pass
-            self._slave.freeInstance()
+            # free the instance but keep the shared library loaded: unloading a pythonfmu binary
+            # while the interpreter still holds objects it created corrupts the heap at exit
+            self._slave.fmi2FreeInstance(self._slave.component)
             self._slave = None
 
     def __enter__(self) -> "PlantFMU":

@@ -94,3 +94,12 @@ def test_front_no_kink_condition_holds_on_a_sliding_trajectory():
     assert W[0, m - 1] == pytest.approx(-p.a, abs=1e-15)
     assert W[2, 0] == pytest.approx(-st.y[3] / p.sigma, rel=1e-12)
     assert np.all(np.diff(W[0, :m]) < 0)
+
+
+def test_material_damping_gives_known_steady_moment_and_no_steady_force():
+    """Relaxation-zone particles relax while moving: steady moment 2 b V (a + sigma)^2 psi, net force 0."""
+    p = TyreParameters(V=1.6)
+    psi = 1e-7
+    o = steady_cornering(p, psi)
+    assert abs(o["F_tyre"] - o["F_k"]) < 1e-9 * abs(o["F_k"])
+    assert (o["M_tyre"] - o["M_k"]) / psi == pytest.approx(2 * p.b * p.V * (p.a + p.sigma) ** 2, rel=1e-6)
