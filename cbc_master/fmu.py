@@ -7,10 +7,13 @@ capability flags are read from the model description, and every FMI failure beco
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
 import hashlib
+import itertools
 import os
-from dataclasses import dataclass, field
+import weakref
+from dataclasses import dataclass
 from pathlib import Path
 
 from fmpy import extract, read_model_description
@@ -19,6 +22,54 @@ from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFr
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
 from fmpy import calloc, free
 from fmpy.logging import addLoggerProxy
+
+
+# One logger for the whole process. fmpy's native logger proxy keeps a single global pointer to
+# the Python logger, so a per-instance callback that is garbage collected leaves it dangling and
+# the next message (often during interpreter shutdown) corrupts the heap. The thunk is created
+# once, deliberately never freed, and routes messages by instance name.
+_LOGS: dict[str, list[str]] = {}
+_CALLBACKS = None
+_LIVE: "weakref.WeakSet[PlantFMU]" = weakref.WeakSet()
+_LIBRARIES: dict[str, ctypes.CDLL] = {}
+_IDS = itertools.count()
+
+
+def _route_log(env, instance, status, category, message) -> None:
+    name = instance.decode(errors="replace") if instance else ""
+    _LOGS.setdefault(name, []).append(
+        f"[{status}] {category.decode(errors='replace') if category else ''}: "
+        f"{message.decode(errors='replace') if message else ''}")
+
+
+def _callbacks() -> fmi2CallbackFunctions:
+    global _CALLBACKS
+    if _CALLBACKS is None:
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(_route_log)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(ctypes.byref(cb))
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(cb))  # immortal: see above
+        _CALLBACKS = cb
+    return _CALLBACKS
+
+
+@atexit.register
+def _close_all() -> None:
+    """Free every instance, then release pythonfmu's interpreter guard while Python is alive.
+
+    pythonfmu 0.7 binaries keep a static shared_ptr that a C++ exit handler destroys and the
+    library's unload hook then resets again (a double release that corrupts the heap at process
+    exit, seen as "corrupted double-linked list"). Calling the exported
+    ``finalizePythonInterpreter`` here empties it first, which makes both later calls no-ops.
+    """
+    for f in list(_LIVE):
+        f.close()
+    for dll in _LIBRARIES.values():
+        fin = getattr(dll, "finalizePythonInterpreter", None)
+        if fin is not None:
+            fin()
 
 
 class FMUStepError(RuntimeError):
@@ -56,16 +107,17 @@ class Capabilities:
     can_handle_variable_step: bool
 
 
-@dataclass
+@dataclass(eq=False)
 class PlantFMU:
     """One co-simulation instance of a plant FMU (FMI 2.0)."""
 
     path: Path
     unzip_dir: Path | None = None
     instance_name: str = "plant"
-    log: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        self.instance_name = f"{self.instance_name}#{next(_IDS)}"
+        self.log: list[str] = _LOGS.setdefault(self.instance_name, [])
         self.path = Path(self.path)
         self.md = read_model_description(str(self.path))
         if self.md.coSimulation is None:
@@ -79,9 +131,6 @@ class PlantFMU:
         self.time = 0.0
 
     # ---- life cycle -----------------------------------------------------------------------------
-    def _logger(self, env, instance, status, category, message) -> None:
-        self.log.append(f"[{status}] {category.decode(errors='replace')}: {message.decode(errors='replace')}")
-
     def _call(self, what: str, fn, *args):
         try:
             return fn(*args)
@@ -90,16 +139,12 @@ class PlantFMU:
 
     def instantiate(self, parameters: dict[str, float | int | bool] | None = None, start_time: float = 0.0) -> None:
         """Instantiate, set start parameters, initialise."""
-        cb = fmi2CallbackFunctions()
-        cb.logger = fmi2CallbackLoggerTYPE(self._logger)
-        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        addLoggerProxy(ctypes.byref(cb))
-        self._callbacks = cb
         self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzip_dir),
                                 modelIdentifier=self.md.coSimulation.modelIdentifier,
                                 instanceName=self.instance_name)
-        self._slave.instantiate(callbacks=cb, loggingOn=True)
+        self._slave.instantiate(callbacks=_callbacks(), loggingOn=True)
+        _LIVE.add(self)
+        _LIBRARIES.setdefault(str(self._slave.dll._name), self._slave.dll)
         self._call("setupExperiment", self._slave.setupExperiment, None, start_time)
         self._call("enterInitializationMode", self._slave.enterInitializationMode)
         if parameters:

@@ -1,0 +1,191 @@
+"""Branches: the stable branch by open-loop sweeps, the unstable one by CBC (seed Sects. 3.2, 4.1).
+
+Three entry points, as in COCO: ``open_loop_sweep`` (stable orbits, like turning the belt speed
+of a rig up and down), ``enter_unstable_branch`` (from a stable orbit at fixed parameter, lower the
+target amplitude until the orbit is the unstable one) and ``trace`` (step the target amplitude
+and solve for the parameter, with a secant predictor). All of them see the plant only through
+the evaluation service.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .correctors import Corrector, Problem, SeedSurrogateCorrector
+from .evaluation import Anchor, EvalRequest, EvalResult
+from .records import PointRecord, make_point
+from .service import Cost, EvaluationService
+
+Progress = Callable[[str], None]
+
+
+def _quiet(msg: str) -> None:
+    pass
+
+
+@dataclass
+class SweepResult:
+    points: list[PointRecord]
+    lost_between: list[tuple[float, float]] = field(default_factory=list)  # (alive, gone) parameter pairs
+
+
+def _gate(openloop: dict) -> tuple[int, float, float, float]:
+    return (int(openloop.get("window", 8)), float(openloop.get("tol_amplitude", 2e-3)),
+            float(openloop.get("tol_omega", 5e-3)), float(openloop.get("max_time", 60.0)))
+
+
+def open_loop_sweep(service: EvaluationService, start: float, step: float, down_to: float, up_to: float,
+                    alive: float, bisect: int = 3, progress: Progress = _quiet) -> SweepResult:
+    """Stable orbits from a large kick at `start`, then running on while stepping the parameter
+    down and up; where the amplitude falls below `alive` the cycle has disappeared, and the
+    bracket is narrowed by bisection from a snapshot of the last live state (when supported)."""
+    cfg = service.cfg
+    gate = _gate(cfg.openloop)
+    rig = service.rig
+    points: list[PointRecord] = []
+    lost = []
+    for direction, limit in ((-1, down_to), (+1, up_to)):
+        p = start
+        first = True
+        last_alive: tuple[float, object | None] | None = None
+        while (p - limit) * direction <= 1e-12:
+            c0 = service.cost.copy()
+            req = EvalRequest(p, 0.0, 0.0, 1.0, control=False, kick=first, start="continue", gate=gate)
+            if first and direction > 0:
+                first = False  # the up sweep starts from the stable orbit at `start`, already recorded
+                res = service.evaluate([req])[0]
+                last_alive = (p, rig.fmu.get_state() if rig.supports_snapshots else None)
+                p += direction * step
+                continue
+            first = False
+            res = service.evaluate([req])[0]
+            dc = service.cost - c0
+            if not (res.A1 > alive):
+                progress(f"open loop {cfg.parameter}={p:.4g}: cycle gone (A1={res.A1:.3g})")
+                if last_alive is not None:
+                    lost.append(_bisect(service, last_alive, p, alive, gate, bisect, points, progress))
+                break
+            pt = make_point("stable-openloop", "open-loop run", p, math.nan, res, dc.evaluations, dc.sim_time,
+                            dc.wall_time, stability="stable", method="open-loop run settled on it")
+            points.append(pt)
+            progress(f"open loop {cfg.parameter}={p:.4g}: A1={res.A1:.5g} peak={res.peak:.5g} "
+                     f"omega={res.omega:.4g} settled={res.settled}")
+            last_alive = (p, rig.fmu.get_state() if rig.supports_snapshots else None)
+            p += direction * step
+    points.sort(key=lambda q: q.parameter)
+    return SweepResult(points, lost)
+
+
+def _bisect(service, last_alive, p_gone, alive, gate, n, points, progress) -> tuple[float, float]:
+    rig = service.rig
+    p_ok, state = last_alive
+    if state is None:
+        return (p_ok, p_gone)
+    for _ in range(n):
+        mid = 0.5 * (p_ok + p_gone)
+        rig.fmu.set_state(state)
+        c0 = service.cost.copy()
+        res = service.evaluate([EvalRequest(mid, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
+        if res.A1 > alive:
+            dc = service.cost - c0
+            points.append(make_point("stable-openloop", "open-loop run", mid, math.nan, res, dc.evaluations,
+                                     dc.sim_time, dc.wall_time, stability="stable",
+                                     method="open-loop run settled on it"))
+            p_ok, state = mid, rig.fmu.get_state()
+        else:
+            p_gone = mid
+        progress(f"open loop bisection: cycle alive at {p_ok:.5g}, gone at {p_gone:.5g}")
+    return (p_ok, p_gone)
+
+
+def confirm(service: EvaluationService, parameter: float, A1: float, A0: float, omega: float,
+            anchor: Anchor | None, release_periods: float, keep_series: bool = False) -> EvalResult:
+    """The accepted point's own evaluation, with a release probe for its stability label."""
+    return service.evaluate([EvalRequest(parameter, A1, A0, omega, anchor=anchor, release=release_periods,
+                                         keep_series=keep_series)])[0]
+
+
+def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
+                          anchor_time: float, corrector: Corrector | None = None, release_periods: float = 6.0,
+                          A1_floor: float = 1e-3, progress: Progress = _quiet) -> PointRecord | None:
+    """At the stable orbit's parameter, lower the target amplitude until Phi changes sign, then
+    solve for the unstable orbit's target amplitude (seed Sect. 4.1)."""
+    corrector = corrector or SeedSurrogateCorrector()
+    p = stable.parameter
+    anchor = Anchor(p, stable.A1, stable.A0, stable.omega, anchor_time)
+    c0 = service.cost.copy()
+    A_hi = stable.A1
+    A = stable.A1 - walk_step
+    bracket = None
+    while A > A1_floor:
+        r = service.evaluate([EvalRequest(p, A, stable.A0, stable.omega, anchor=anchor)])[0]
+        if r.settled:
+            phi = A - r.A1
+            progress(f"entering unstable branch: A1_target={A:.5g} Phi={phi:+.3g}")
+            if phi > 0:
+                bracket = (A, A_hi)
+                break
+            A_hi = A
+        A -= walk_step
+    if bracket is None:
+        return None
+    prob = Problem("amplitude", p, 0.5 * sum(bracket), max(half_width, 0.5 * (bracket[1] - bracket[0])),
+                   stable.A0, stable.omega, anchor, (A1_floor, stable.A1))
+    sol = corrector.solve(service, prob)
+    if sol is None:
+        return None
+    res = confirm(service, p, sol.value, stable.A0, stable.omega, anchor, release_periods)
+    dc = service.cost - c0
+    return make_point("cbc", corrector.name, p, sol.value, res, dc.evaluations, dc.sim_time, dc.wall_time,
+                      note="branch start from the stable orbit")
+
+
+def trace(service: EvaluationService, start: list[PointRecord], direction: int, A1_step: float, A1_min: float,
+          A1_max: float, half_width: float, anchor_time: float, corrector: Corrector | None = None,
+          release_periods: float = 6.0, max_points: int = 60, on_point: Callable[[PointRecord], None] | None = None,
+          progress: Progress = _quiet) -> tuple[list[PointRecord], str]:
+    """Step the target amplitude by direction*A1_step and solve for the parameter (seed Sect. 3.2).
+
+    Returns the new points and why the trace stopped.
+    """
+    corrector = corrector or SeedSurrogateCorrector()
+    pts = list(start)
+    new: list[PointRecord] = []
+    lo, hi = service.cfg.parameter_range
+    reason = "max_points reached"
+    for _ in range(max_points):
+        last = pts[-1]
+        A1t = last.A1_target + direction * A1_step
+        if A1t < A1_min or A1t > A1_max:
+            reason = f"target amplitude limit reached ({A1t:.4g})"
+            break
+        if len(pts) >= 2 and pts[-1].A1_target != pts[-2].A1_target:
+            a, b = pts[-2], pts[-1]
+            centre = b.parameter + (b.parameter - a.parameter) / (b.A1_target - a.A1_target) * (A1t - b.A1_target)
+        else:
+            centre = last.parameter
+        centre = float(np.clip(centre, lo, hi))
+        anchor = Anchor(last.parameter, last.A1_target, last.A0, last.omega, anchor_time)
+        c0 = service.cost.copy()
+        sol = corrector.solve(service, Problem("parameter", centre, A1t, half_width, last.A0, last.omega, anchor,
+                                               (lo, hi)))
+        if sol is None:
+            reason = f"no root for A1_target={A1t:.5g} near {service.cfg.parameter}={centre:.5g}"
+            break
+        res = confirm(service, sol.value, A1t, last.A0, last.omega, anchor, release_periods)
+        dc = service.cost - c0
+        pt = make_point("cbc", corrector.name, sol.value, A1t, res, dc.evaluations, dc.sim_time, dc.wall_time,
+                        note=sol.note)
+        progress(f"CBC point {service.cfg.parameter}={pt.parameter:.5g} A1_target={A1t:.5g} A1={pt.A1:.5g} "
+                 f"{pt.stability} ({dc.evaluations} evaluations, {dc.sim_time:.0f} s simulated)")
+        pts.append(pt)
+        new.append(pt)
+        if on_point:
+            on_point(pt)
+    return new, reason
+
+
+__all__ = ["SweepResult", "open_loop_sweep", "enter_unstable_branch", "trace", "confirm", "Cost"]

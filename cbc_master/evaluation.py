@@ -1,0 +1,235 @@
+"""One plant evaluation: run the rig at a parameter value and target until steady, and measure.
+
+Contract: an :class:`EvalRequest` fully determines its :class:`EvalResult` (for FMUs with state
+snapshots): the start is either a cold start from the rig's start values or the snapshot at the
+end of a fixed *anchor* run, which any process can recompute and caches. That is what makes
+serial, parallel and resumed runs give identical branches without moving FMU states between
+processes. FMUs without snapshots fall back to running on from the instance's last state.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from .control import PhaseLockedPD
+from .fmu import FMUStepError
+from .measure import PeriodTracker, steady_state
+from .rig import Rig
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """A closed-loop run of fixed length from a cold start; its end state is a warm start."""
+
+    parameter: float
+    A1: float
+    A0: float
+    omega: float
+    duration: float
+
+
+@dataclass(frozen=True)
+class EvalRequest:
+    """What to run. ``control=False`` is an open-loop run (A1 then only seeds omega)."""
+
+    parameter: float
+    A1: float
+    A0: float
+    omega: float
+    control: bool = True
+    anchor: Anchor | None = None
+    kick: bool = False            # cold start with the rig's [kick] values (large initial excitation)
+    release: float = 0.0          # after settling, run this many periods open loop (stability probe)
+    keep_series: bool = False
+    start: str = "auto"           # "auto": kick / anchor / cold start as above; "continue": run on from
+                                  # the instance's current state (sweeps; never journaled as replayable)
+    gate: tuple[int, float, float, float] | None = None  # (window, tol_amplitude, tol_omega, max_time)
+
+    def key(self) -> str:
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()
+
+
+@dataclass
+class EvalResult:
+    """Measured steady state (means over the gate's last window) and the cost of getting it."""
+
+    settled: bool
+    A1: float
+    A0: float
+    omega: float
+    peak: float
+    spread: float
+    u_rms: float
+    u_peak: float
+    u_psi: float
+    u_rate: float
+    plant_rms: float
+    records: dict[str, float]
+    sim_time: float
+    wall_time: float
+    periods: int
+    error: str | None = None
+    release_amplitudes: list[float] = field(default_factory=list)
+    release_times: list[float] = field(default_factory=list)
+    series: dict[str, list[float]] | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EvalResult":
+        return cls(**d)
+
+    @classmethod
+    def failed(cls, message: str, sim_time: float, wall_time: float) -> "EvalResult":
+        nan = math.nan
+        return cls(False, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, {}, sim_time, wall_time, 0, message)
+
+
+class Evaluator:
+    """Runs requests on one rig; keeps a small cache of anchor snapshots (per process)."""
+
+    def __init__(self, rig: Rig, cache_size: int = 6):
+        self.rig = rig
+        self._anchors: OrderedDict[Anchor, object] = OrderedDict()
+        self.cache_size = cache_size
+        self.anchor_sim_time = 0.0
+
+    # ---- starts ---------------------------------------------------------------------------------
+    def _on_orbit_values(self, A1: float, A0: float, omega: float) -> dict[str, float]:
+        m = self.rig.cfg.on_orbit_start
+        vals = {}
+        if "angle" in m:
+            vals[m["angle"]] = A0
+        if "rate" in m:
+            vals[m["rate"]] = omega * A1
+        return vals
+
+    def _start(self, req: EvalRequest) -> None:
+        rig = self.rig
+        if req.kick:
+            rig.cold_start(req.parameter, dict(rig.cfg.kick))
+            return
+        if req.start == "continue" and rig.active:
+            rig.set_parameter(req.parameter)
+            return
+        if req.anchor is None:
+            rig.cold_start(req.parameter, self._on_orbit_values(req.A1, req.A0, req.omega))
+            return
+        if not rig.supports_snapshots:
+            if not rig.active:  # running on from the last state
+                rig.cold_start(req.parameter, self._on_orbit_values(req.A1, req.A0, req.omega))
+            rig.set_parameter(req.parameter)
+            return
+        a = req.anchor
+        state = self._anchors.get(a)
+        if state is None:
+            rig.cold_start(a.parameter, self._on_orbit_values(a.A1, a.A0, a.omega))
+            ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, a.A1, a.A0, a.omega)
+            t0 = rig.fmu.time
+            _run(rig, ctl, a.duration, None, track_fixed_point=True)
+            self.anchor_sim_time += rig.fmu.time - t0
+            state = rig.fmu.get_state()
+            self._anchors[a] = state
+            while len(self._anchors) > self.cache_size:
+                _, old = self._anchors.popitem(last=False)
+                rig.fmu.free_state(old)
+        else:
+            self._anchors.move_to_end(a)
+        rig.fmu.set_state(state)
+        rig.set_parameter(req.parameter)
+
+    # ---- evaluation -----------------------------------------------------------------------------
+    def evaluate(self, req: EvalRequest) -> EvalResult:
+        rig = self.rig
+        w0 = time.perf_counter()
+        sim0 = self.anchor_sim_time
+        t_start = 0.0
+        try:
+            self._start(req)
+            t_start = rig.fmu.time
+            ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, req.A1, req.A0, req.omega, enabled=req.control)
+            gate = rig.cfg.measure
+            if req.gate is not None:
+                w, tol_a, tol_w, tmax = req.gate
+                gate = replace(gate, window=int(w), tol_amplitude=tol_a, tol_omega=tol_w, max_time=tmax)
+            tracker, verdict = _run(rig, ctl, gate.max_time, gate, track_fixed_point=True)
+        except (FMUStepError, ValueError) as e:
+            sim = rig.fmu.time - t_start + self.anchor_sim_time - sim0
+            rig.close()
+            self._anchors.clear()
+            return EvalResult.failed(str(e), sim, time.perf_counter() - w0)
+        res = _result(rig, tracker, verdict)
+        if req.keep_series and verdict is not None:
+            S = tracker.series(verdict.window[0].t0)
+            names = ["t", "angle", "rate", "control", "target", "plant_torque", *rig.record_names]
+            res.series = {n: S[:, j].tolist() for j, n in enumerate(names)}
+        if req.release > 0 and verdict is not None and verdict.settled:
+            try:
+                rel = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, res.A1, res.A0, res.omega, enabled=False)
+                tr, _ = _run(rig, rel, req.release * 2 * math.pi / res.omega, None, track_fixed_point=False)
+                res.release_amplitudes = [p.A1 for p in tr.periods]
+                res.release_times = [p.t0 for p in tr.periods]
+            except FMUStepError as e:
+                res.error = f"release probe: {e}"
+        res.sim_time = rig.fmu.time - t_start + self.anchor_sim_time - sim0
+        res.wall_time = time.perf_counter() - w0
+        return res
+
+
+def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, track_fixed_point: bool):
+    """Closed (or open) loop for at most `duration`; stops early when the gate says settled."""
+    tracker = PeriodTracker()
+    dt = rig.cfg.dt
+    n = int(math.ceil(duration / dt - 1e-9))
+    verdict = None
+    fmu = rig.fmu
+    has_torque = bool(rig.vr_torque)
+    has_rec = bool(rig.record_names)
+    for _ in range(n):
+        x, v = rig.measure()
+        u, phi, xt = ctl.torque(x, v)
+        row = [fmu.time, x, v, u, xt, rig.plant_torque() if has_torque else math.nan]
+        if has_rec:
+            row += rig.record()
+        st = tracker.add(row)
+        if st is not None:
+            if track_fixed_point and ctl.enabled:
+                ctl.A0 = st.A0
+                ctl.omega = st.omega
+            if gate is not None:
+                verdict = steady_state(tracker.periods, gate)
+                if verdict is not None and verdict.settled:
+                    break
+        rig.step(u, dt)
+    return tracker, verdict
+
+
+def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:
+    if verdict is None:
+        ps = tracker.periods[-1:] or []
+        if not ps:
+            return EvalResult(False, 0.0, 0.0, math.nan, 0.0, math.nan, 0.0, 0.0, 0.0, 0.0, math.nan,
+                              {n: math.nan for n in rig.record_names}, 0.0, 0.0, 0, "no whole period measured")
+        window = ps
+        settled, A1, A0, om, spread = False, ps[-1].A1, ps[-1].A0, ps[-1].omega, math.nan
+    else:
+        window = verdict.window
+        settled, A1, A0, om, spread = verdict.settled, verdict.A1, verdict.A0, verdict.omega, verdict.spread
+
+    def mean(attr):
+        return float(np.mean([getattr(p, attr) for p in window]))
+
+    recs = {}
+    for j, name in enumerate(rig.record_names):
+        vals = [p.records[j] for p in window]
+        recs[name] = float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else math.nan
+    return EvalResult(settled, A1, A0, om, mean("peak"), spread, mean("u_rms"),
+                      float(max(p.u_peak for p in window)), mean("u_psi"), mean("u_rate"), mean("plant_rms"),
+                      recs, 0.0, 0.0, len(tracker.periods), None if settled else "not settled within max_time")

@@ -1,0 +1,142 @@
+"""Measurement: whole periods from rate zero crossings, first-harmonic projection, steady-state gate.
+
+Why whole periods: a Fourier projection over an integer number of periods of the measured
+signal has no leakage, and the per-period coefficients are the quantities whose settling the
+gate watches (as in Barton's CBC codes), more robust than a fixed transient time.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .rig import MeasureSettings
+
+#: sample columns: t, angle, rate, control torque, target angle, plant torque, then records
+T, X, V, U, XT, MP = range(6)
+
+
+@dataclass
+class PeriodStats:
+    """Measures of one period [t0, t0 + period] of the angle."""
+
+    t0: float
+    period: float
+    A0: float
+    A1: float
+    peak: float          # (max - min) / 2
+    u_rms: float
+    u_peak: float
+    u_psi: float         # first harmonic of the control in phase with the angle
+    u_rate: float        # ... in phase with the rate (the part that feeds or drains energy)
+    plant_rms: float
+    records: list[float] = field(default_factory=list)
+
+    @property
+    def omega(self) -> float:
+        return 2 * math.pi / self.period
+
+
+def _trapz(y: np.ndarray, t: np.ndarray) -> float:
+    return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t)))
+
+
+def analyse_period(S: np.ndarray, t0: float, t1: float) -> PeriodStats:
+    """Period statistics of samples S (rows: samples, columns as above) covering [t0, t1]."""
+    t = S[:, T]
+    inside = (t > t0) & (t < t1)
+    rows = [np.interp(t0, t, S[:, j]) for j in range(S.shape[1])]
+    rows_end = [np.interp(t1, t, S[:, j]) for j in range(S.shape[1])]
+    P = np.vstack([rows, S[inside], rows_end])
+    tt = P[:, T]
+    period = t1 - t0
+    th = 2 * math.pi * (tt - t0) / period
+    c, s = np.cos(th), np.sin(th)
+    x = P[:, X]
+    A0 = _trapz(x, tt) / period
+    a1 = 2 * _trapz(x * c, tt) / period
+    b1 = 2 * _trapz(x * s, tt) / period
+    A1 = math.hypot(a1, b1)
+    th0 = math.atan2(b1, a1)
+    u = P[:, U]
+    ua = 2 * _trapz(u * c, tt) / period
+    ub = 2 * _trapz(u * s, tt) / period
+    u_psi = ua * math.cos(th0) + ub * math.sin(th0)
+    u_rate = ua * math.sin(th0) - ub * math.cos(th0)
+    u_rms = math.sqrt(max(_trapz(u * u, tt) / period, 0.0))
+    mp = P[:, MP]
+    plant_rms = math.sqrt(max(_trapz(mp * mp, tt) / period, 0.0)) if np.all(np.isfinite(mp)) else math.nan
+    records = []
+    for j in range(6, P.shape[1]):
+        col = P[:, j]
+        fin = np.isfinite(col)
+        records.append(float(np.mean(col[fin])) if fin.any() else math.nan)
+    seg = S[inside, X]
+    peak = 0.5 * (max(seg.max(), x[0], x[-1]) - min(seg.min(), x[0], x[-1])) if seg.size else 0.0
+    return PeriodStats(t0, period, A0, A1, peak, u_rms, float(np.max(np.abs(u))), u_psi, u_rate, plant_rms,
+                       records)
+
+
+class PeriodTracker:
+    """Collects samples and closes a period at each upward zero crossing of the rate."""
+
+    def __init__(self) -> None:
+        self.rows: list[list[float]] = []
+        self.crossings: list[float] = []
+        self.periods: list[PeriodStats] = []
+        self._start = 0
+
+    def add(self, row: list[float]) -> PeriodStats | None:
+        rows = self.rows
+        rows.append(row)
+        if len(rows) < 2:
+            return None
+        va, vb = rows[-2][V], row[V]
+        if not (va < 0.0 <= vb):
+            return None
+        ta, tb = rows[-2][T], row[T]
+        tc = ta - va * (tb - ta) / (vb - va)
+        self.crossings.append(tc)
+        if len(self.crossings) < 2:
+            self._start = len(rows) - 2
+            return None
+        S = np.array(rows[self._start:])
+        st = analyse_period(S, self.crossings[-2], tc)
+        self.periods.append(st)
+        self._start = len(rows) - 2
+        return st
+
+    def series(self, t_from: float) -> np.ndarray:
+        S = np.array(self.rows)
+        return S[S[:, T] >= t_from]
+
+
+@dataclass
+class GateVerdict:
+    settled: bool
+    A1: float
+    A0: float
+    omega: float
+    spread: float
+    window: list[PeriodStats]
+
+
+def steady_state(periods: list[PeriodStats], cfg: MeasureSettings) -> GateVerdict | None:
+    """Settled when two consecutive windows agree: |dA1|, |dA0| < tol, |d omega|/omega < tol_omega."""
+    W = cfg.window
+    usable = periods[cfg.skip:]
+    if len(usable) < 2 * W:
+        return None
+    last, prev = usable[-W:], usable[-2 * W: -W]
+
+    def mean(ps, attr):
+        return float(np.mean([getattr(p, attr) for p in ps]))
+
+    dA1 = abs(mean(last, "A1") - mean(prev, "A1"))
+    dA0 = abs(mean(last, "A0") - mean(prev, "A0"))
+    om = mean(last, "omega")
+    dom = abs(om - mean(prev, "omega")) / om
+    settled = dA1 < cfg.tol_amplitude and dA0 < cfg.tol_amplitude and dom < cfg.tol_omega
+    spread = float(np.std([p.A1 for p in last]))
+    return GateVerdict(settled, mean(last, "A1"), mean(last, "A0"), om, spread, last)

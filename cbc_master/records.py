@@ -1,0 +1,115 @@
+"""Branch points and how they are written (CSV for tables, JSON for everything).
+
+Why a flat record: every number a user needs to judge a point (target vs measured amplitude,
+residual control relative to the plant's own torque, cost, how stability was decided) sits on
+one row, so the CSV is self-explanatory and the JSON round-trips.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .evaluation import EvalResult
+
+
+@dataclass
+class PointRecord:
+    branch: str                   # "stable-openloop" or "cbc"
+    corrector: str
+    parameter: float
+    A1_target: float
+    A1: float
+    A0: float
+    omega: float
+    peak: float
+    stability: str                # "stable", "unstable" or "undetermined"
+    stability_method: str
+    growth_rate: float            # open-loop growth rate of the release probe [1/s] (NaN if none)
+    residual: float               # A1_target - A1 at the accepted point
+    u_rms: float
+    u_peak: float
+    plant_rms: float
+    u_rms_rel: float
+    u_peak_rel: float
+    u_psi: float
+    u_rate: float
+    settled: bool
+    evaluations: int
+    sim_time: float
+    wall_time: float
+    records: dict[str, float] = field(default_factory=dict)
+    note: str = ""
+
+    def flat(self) -> dict:
+        d = asdict(self)
+        recs = d.pop("records")
+        d.update({f"rec_{k}": v for k, v in recs.items()})
+        return d
+
+
+def release_growth_rate(res: EvalResult) -> float:
+    """Growth rate of the departure from the orbit after the control is switched off.
+
+    The increments of the per-period amplitude of an exponential departure (or approach) scale
+    like exp(lambda t); lambda > 0 means the open-loop orbit is unstable.
+    """
+    A = np.array(res.release_amplitudes)
+    t = np.array(res.release_times)
+    if A.size < 4:
+        return math.nan
+    d = np.abs(np.diff(A))
+    tt = t[1:]
+    ok = d > 1e-7
+    if ok.sum() < 3:
+        return math.nan
+    return float(np.polyfit(tt[ok], np.log(d[ok]), 1)[0])
+
+
+def stability_from_release(rate: float) -> str:
+    if not math.isfinite(rate):
+        return "undetermined"
+    return "unstable" if rate > 0 else "stable"
+
+
+def make_point(branch: str, corrector: str, parameter: float, A1_target: float, res: EvalResult,
+               evaluations: int, sim_time: float, wall_time: float, stability: str | None = None,
+               method: str = "", note: str = "") -> PointRecord:
+    rate = release_growth_rate(res)
+    if stability is None:
+        stability = stability_from_release(rate)
+        method = "release probe: sign of the growth rate of the open-loop departure"
+    rel = lambda x: x / res.plant_rms if res.plant_rms and math.isfinite(res.plant_rms) else math.nan  # noqa: E731
+    return PointRecord(branch, corrector, parameter, A1_target, res.A1, res.A0, res.omega, res.peak, stability,
+                       method, rate, A1_target - res.A1 if math.isfinite(A1_target) else math.nan, res.u_rms,
+                       res.u_peak, res.plant_rms, rel(res.u_rms), rel(res.u_peak), res.u_psi, res.u_rate,
+                       res.settled, evaluations, sim_time, wall_time, dict(res.records), note)
+
+
+def write_branch(points: list[PointRecord], out_dir: str | Path, stem: str = "branch",
+                 meta: dict | None = None) -> tuple[Path, Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = [p.flat() for p in points]
+    cols = list(rows[0]) if rows else []
+    for r in rows:
+        cols += [k for k in r if k not in cols]
+    csv_path = out_dir / f"{stem}.csv"
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+    json_path = out_dir / f"{stem}.json"
+    doc = {"meta": meta or {}, "points": [asdict(p) for p in points]}
+    json_path.write_text(json.dumps(doc, indent=1, default=float, allow_nan=True))
+    return csv_path, json_path
+
+
+def read_branch(path: str | Path) -> tuple[dict, list[PointRecord]]:
+    doc = json.loads(Path(path).read_text())
+    return doc.get("meta", {}), [PointRecord(**p) for p in doc["points"]]

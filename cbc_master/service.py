@@ -1,0 +1,135 @@
+"""Evaluation service: runs batches of requests serially, in a process pool, or on a Dask cluster.
+
+Why a service: correctors ask for a mesh of evaluations at once and do not care where they run.
+Every finished evaluation goes to the journal the moment it completes, and requests already in
+the journal are answered from it (that is how --resume works). Each worker process holds its own
+FMU instance, created on first use.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from .evaluation import EvalRequest, EvalResult, Evaluator
+from .journal import Journal
+from .rig import Rig, RigConfig
+
+_WORKER: dict = {}
+
+
+def _evaluator(cfg: RigConfig, fmu_path: str, unzip_dir: str | None) -> Evaluator:
+    key = (fmu_path, repr(cfg))
+    ev = _WORKER.get(key)
+    if ev is None:
+        ev = Evaluator(Rig(cfg, fmu_path, unzip_dir, instance_name=f"worker{len(_WORKER)}"))
+        _WORKER[key] = ev
+    return ev
+
+
+def _evaluate_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, req: EvalRequest) -> dict:
+    return _evaluator(cfg, fmu_path, unzip_dir).evaluate(req).to_dict()
+
+
+@dataclass
+class Cost:
+    """Plant evaluations, simulated and wall seconds (journal hits cost nothing)."""
+
+    evaluations: int = 0
+    sim_time: float = 0.0
+    wall_time: float = 0.0
+
+    def __sub__(self, other: "Cost") -> "Cost":
+        return Cost(self.evaluations - other.evaluations, self.sim_time - other.sim_time,
+                    self.wall_time - other.wall_time)
+
+    def copy(self) -> "Cost":
+        return Cost(**asdict(self))
+
+
+class EvaluationService:
+    def __init__(self, cfg: RigConfig, fmu_path: str | Path, journal: Journal | None = None, workers: int = 1,
+                 scheduler: str | None = None, unzip_dir: str | Path | None = None):
+        self.cfg = cfg
+        self.fmu_path = str(fmu_path)
+        self.journal = journal
+        self.cost = Cost()
+        self.on_result = None  # progress callback(request, result)
+        if unzip_dir is None:
+            from .fmu import extract_cached
+
+            unzip_dir = extract_cached(self.fmu_path)
+        self.unzip_dir = str(unzip_dir)
+        self._local = _evaluator(cfg, self.fmu_path, self.unzip_dir)
+        self._pool = None
+        self._client = None
+        if scheduler:
+            try:
+                from dask.distributed import Client
+            except ImportError as e:
+                raise RuntimeError("--scheduler needs the optional dependency: pip install 'shimmy-cbc[cluster]'") from e
+            self._client = Client(scheduler)
+        elif workers > 1:
+            if not self._local.rig.supports_snapshots:
+                raise RuntimeError("parallel evaluation needs an FMU with state snapshots (canGetAndSetFMUstate); "
+                                   "without them evaluations run on from each other and depend on their order")
+            self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+
+    @property
+    def rig(self) -> Rig:
+        return self._local.rig
+
+    def evaluate(self, requests: list[EvalRequest]) -> list[EvalResult]:
+        """Results in request order; journal hits are free, new results are journaled on arrival."""
+        out: list[EvalResult | None] = [None] * len(requests)
+        todo = []
+        for i, r in enumerate(requests):
+            hit = self.journal.evals.get(r.key()) if self.journal and r.start != "continue" else None
+            if hit is not None:
+                out[i] = EvalResult.from_dict(hit)
+            else:
+                todo.append(i)
+        w0 = time.perf_counter()
+        local = [i for i in todo if requests[i].start == "continue"]
+        for i in local:  # state-dependent runs stay on the local instance, in order
+            self._finish(requests[i], self._local.evaluate(requests[i]).to_dict(), out, i)
+        todo = [i for i in todo if requests[i].start != "continue"]
+        if self._pool is None and self._client is None:
+            for i in todo:
+                self._finish(requests[i], self._local.evaluate(requests[i]).to_dict(), out, i)
+        elif self._pool is not None:
+            futs = {self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i]): i
+                    for i in todo}
+            while futs:
+                done, _ = wait(futs, return_when=FIRST_COMPLETED)
+                for f in done:
+                    i = futs.pop(f)
+                    self._finish(requests[i], f.result(), out, i)
+        else:
+            futs = {self._client.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i],
+                                        pure=False): i for i in todo}
+            from dask.distributed import as_completed
+
+            for f in as_completed(list(futs)):
+                i = futs[f]
+                self._finish(requests[i], f.result(), out, i)
+        self.cost.wall_time += time.perf_counter() - w0
+        return out  # type: ignore[return-value]
+
+    def _finish(self, req: EvalRequest, res: dict, out: list, i: int) -> None:
+        if self.journal and req.start != "continue":
+            self.journal.append({"kind": "eval", "key": req.key(), "request": asdict(req), "result": res})
+        r = EvalResult.from_dict(res)
+        self.cost.evaluations += 1
+        self.cost.sim_time += r.sim_time
+        out[i] = r
+        if self.on_result:
+            self.on_result(req, r)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+        if self._client is not None:
+            self._client.close()
