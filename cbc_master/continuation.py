@@ -40,8 +40,9 @@ def _gate(openloop: dict) -> tuple[int, float, float, float]:
 def open_loop_sweep(service: EvaluationService, start: float, step: float, down_to: float, up_to: float,
                     alive: float, bisect: int = 3, progress: Progress = _quiet) -> SweepResult:
     """Stable orbits from a large kick at `start`, then running on while stepping the parameter
-    down and up; where the amplitude falls below `alive` the cycle has disappeared, and the
-    bracket is narrowed by bisection from a snapshot of the last live state (when supported)."""
+    down and up; where the amplitude falls below `alive`, or does not settle (the slow passage
+    past a fold), the cycle has disappeared, and the bracket is narrowed by bisection from a
+    snapshot of the last live state (when supported)."""
     cfg = service.cfg
     gate = _gate(cfg.openloop)
     rig = service.rig
@@ -63,8 +64,8 @@ def open_loop_sweep(service: EvaluationService, start: float, step: float, down_
             first = False
             res = service.evaluate([req])[0]
             dc = service.cost - c0
-            if not (res.A1 > alive):
-                progress(f"open loop {cfg.parameter}={p:.4g}: cycle gone (A1={res.A1:.3g})")
+            if not (res.settled and res.A1 > alive):  # a slow drift past a fold is not a cycle
+                progress(f"open loop {cfg.parameter}={p:.4g}: cycle gone (A1={res.A1:.3g}, settled={res.settled})")
                 if last_alive is not None:
                     lost.append(_bisect(service, last_alive, p, alive, gate, bisect, points, progress))
                 break
@@ -89,7 +90,7 @@ def _bisect(service, last_alive, p_gone, alive, gate, n, points, progress) -> tu
         rig.fmu.set_state(state)
         c0 = service.cost.copy()
         res = service.evaluate([EvalRequest(mid, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
-        if res.A1 > alive:
+        if res.settled and res.A1 > alive:
             dc = service.cost - c0
             points.append(make_point("stable-openloop", "open-loop run", mid, math.nan, res, dc.evaluations,
                                      dc.sim_time, dc.wall_time, stability="stable",

@@ -1,0 +1,90 @@
+"""The master on a known-answer plant (subcritical Hopf + fold of cycles) against shooting."""
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+from cbc_master.continuation import enter_unstable_branch, open_loop_sweep, trace
+from cbc_master.journal import Journal
+from cbc_master.rig import RigConfig
+from cbc_master.service import EvaluationService
+
+sys.path.insert(0, str(Path(__file__).parent))
+import hopf_reference as ref  # noqa: E402
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "examples" / "hopf_oscillator"
+
+
+@pytest.fixture(scope="module")
+def hopf_fmu(tmp_path_factory):
+    sys.path.insert(0, str(EXAMPLE))
+    try:
+        import build
+        return build.build(tmp_path_factory.mktemp("hopf"))
+    finally:
+        sys.path.remove(str(EXAMPLE))
+        sys.modules.pop("build", None)
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
+
+
+@pytest.fixture(scope="module")
+def service(cfg, hopf_fmu, tmp_path_factory):
+    s = EvaluationService(cfg, hopf_fmu, Journal(tmp_path_factory.mktemp("j") / "journal.jsonl"))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def sweep(service, cfg):
+    ol = cfg.openloop
+    return open_loop_sweep(service, ol["start"], ol["step"], ol["down_to"], ol["up_to"], ol["alive"], bisect=4)
+
+
+def test_stable_branch_matches_shooting(sweep):
+    assert len(sweep.points) >= 10
+    for p in sweep.points:
+        stable = ref.cycles(p.parameter)[-1]
+        assert p.A1 == pytest.approx(stable[0], rel=0.03)
+        assert p.omega == pytest.approx(stable[1], rel=0.03)
+        assert p.stability == "stable"
+
+
+def test_sweep_brackets_the_fold(sweep):
+    mu_fold = ref.fold()
+    (alive, gone), = sweep.lost_between
+    assert gone < mu_fold + 1e-3 and mu_fold - 1e-3 < alive
+    assert alive - gone < 0.01
+
+
+@pytest.fixture(scope="module")
+def unstable_points(service, cfg, sweep):
+    c = cfg.continuation
+    stable = next(p for p in sweep.points if abs(p.parameter - c["start"]) < 1e-9)
+    p0 = enter_unstable_branch(service, stable, 0.1, c["dA"], c["anchor_time"])
+    assert p0 is not None
+    new, _ = trace(service, [p0], -1, c["A1_step"], c["A1_min"], 2.0, c["dV"], c["anchor_time"], max_points=3)
+    return [p0, *new]
+
+
+def test_unstable_orbits_match_shooting(unstable_points):
+    assert len(unstable_points) == 4
+    for p in unstable_points:
+        small = ref.cycles(p.parameter)[0]
+        assert p.A1 == pytest.approx(small[0], rel=0.03)
+        assert p.omega == pytest.approx(small[1], rel=0.03)
+        assert p.stability == "unstable" and p.growth_rate > 0
+        assert p.settled and abs(p.residual) < 1e-3
+    # the descent moves towards the Hopf point at mu = 0
+    mus = [p.parameter for p in unstable_points]
+    assert all(b > a for a, b in zip(mus, mus[1:]))
+
+
+def test_point_records_carry_costs_and_invasiveness(unstable_points):
+    for p in unstable_points:
+        assert p.evaluations >= 7 and p.sim_time > 0 and p.wall_time > 0
+        assert math.isfinite(p.u_rms) and p.u_rms < 0.2 * 2.0 * p.omega * p.A1  # small next to k_d * rate amplitude
