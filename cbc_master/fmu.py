@@ -138,7 +138,8 @@ class PlantFMU:
             raise FMUStepError(f"{what} failed at t={self.time:.6g} s: {e}", self.log) from None
 
     def instantiate(self, parameters: dict[str, float | int | bool] | None = None, start_time: float = 0.0) -> None:
-        """Instantiate, set start parameters, initialise."""
+        """Instantiate, set start parameters, initialise (the log starts afresh)."""
+        self.log.clear()
         self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzip_dir),
                                 modelIdentifier=self.md.coSimulation.modelIdentifier,
                                 instanceName=self.instance_name)

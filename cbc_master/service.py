@@ -35,15 +35,17 @@ def _evaluate_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, re
 
 @dataclass
 class Cost:
-    """Plant evaluations, simulated and wall seconds (journal hits cost nothing)."""
+    """Plant evaluations and simulated seconds the algorithm used (journal hits included, so a
+    resumed run reports the same costs), wall seconds spent in this process, journal hits."""
 
     evaluations: int = 0
     sim_time: float = 0.0
     wall_time: float = 0.0
+    replayed: int = 0
 
     def __sub__(self, other: "Cost") -> "Cost":
         return Cost(self.evaluations - other.evaluations, self.sim_time - other.sim_time,
-                    self.wall_time - other.wall_time)
+                    self.wall_time - other.wall_time, self.replayed - other.replayed)
 
     def copy(self) -> "Cost":
         return Cost(**asdict(self))
@@ -89,6 +91,9 @@ class EvaluationService:
             hit = self.journal.evals.get(r.key()) if self.journal and r.start != "continue" else None
             if hit is not None:
                 out[i] = EvalResult.from_dict(hit)
+                self.cost.evaluations += 1
+                self.cost.sim_time += out[i].sim_time
+                self.cost.replayed += 1
             else:
                 todo.append(i)
         w0 = time.perf_counter()

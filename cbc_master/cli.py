@@ -1,0 +1,61 @@
+"""Command line: ``cbc-master trace`` (and ``cbc-master check``)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .fmu import PlantFMU
+from .rig import RigConfig, RigError, check_rig
+
+
+def _fmu_path(args, cfg: RigConfig) -> str:
+    path = args.fmu or cfg.fmu
+    if not path:
+        raise RigError(["no FMU given: pass --fmu or set [fmu] path in the rig file"])
+    return path
+
+
+def _check(args) -> int:
+    cfg = RigConfig.from_toml(args.rig)
+    problems = check_rig(cfg, PlantFMU(_fmu_path(args, cfg)))
+    if problems:
+        raise RigError(problems)
+    print(f"{args.rig}: fits {_fmu_path(args, cfg)}")
+    return 0
+
+
+def _trace(args) -> int:
+    from .run import run_trace
+
+    cfg = RigConfig.from_toml(args.rig)
+    meta = run_trace(cfg, _fmu_path(args, cfg), args.out, resume=args.resume, workers=args.workers,
+                     scheduler=args.scheduler)
+    print(f"{meta['evaluations']} plant evaluations, {meta['sim_time']:.0f} s simulated, "
+          f"{meta['wall_time']:.0f} s wall; results in {args.out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="cbc-master",
+                                 description="Control-based continuation of periodic orbits of a plant FMU")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    t = sub.add_parser("trace", help="trace stable (open loop) and unstable (CBC) branches")
+    t.add_argument("--fmu", help="plant FMU (default: [fmu] path of the rig file)")
+    t.add_argument("--rig", required=True, help="rig file (TOML)")
+    t.add_argument("--out", required=True, help="output folder")
+    t.add_argument("--resume", action="store_true", help="continue a killed run from its journal")
+    t.add_argument("--workers", type=int, default=1, help="worker processes for mesh evaluations")
+    t.add_argument("--scheduler", help="Dask distributed scheduler address (instead of local workers)")
+    c = sub.add_parser("check", help="check a rig file against an FMU and exit")
+    c.add_argument("--fmu")
+    c.add_argument("--rig", required=True)
+    args = ap.parse_args(argv)
+    try:
+        return {"trace": _trace, "check": _check}[args.cmd](args)
+    except RigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

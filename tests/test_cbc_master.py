@@ -1,0 +1,151 @@
+"""Master mechanics: rig checks, failures, journal/resume after kill -9, parallel = serial, tyre smoke."""
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from cbc_master.evaluation import EvalRequest
+from cbc_master.fmu import PlantFMU
+from cbc_master.journal import Journal
+from cbc_master.rig import Rig, RigConfig, RigError, check_rig
+from cbc_master.run import run_trace
+from cbc_master.service import EvaluationService
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "docs" / "examples" / "hopf_oscillator"
+TYRE_RIG = ROOT / "fmu_src" / "tyre_caster.rig.toml"
+
+
+@pytest.fixture(scope="module")
+def hopf_fmu(tmp_path_factory):
+    sys.path.insert(0, str(EXAMPLE))
+    try:
+        import build
+        return build.build(tmp_path_factory.mktemp("hopf"))
+    finally:
+        sys.path.remove(str(EXAMPLE))
+        sys.modules.pop("build", None)
+
+
+def small_rig(tmp_path: Path, fmu: Path) -> Path:
+    """The example rig with a short sweep and a short trace (a test-sized run)."""
+    doc = tomllib.loads((EXAMPLE / "hopf_oscillator.rig.toml").read_text())
+    text = (EXAMPLE / "hopf_oscillator.rig.toml").read_text()
+    text = text.replace('path = "HopfOscillator.fmu"', f'path = "{fmu}"')
+    text = text.replace(f"down_to = {doc['openloop']['down_to']}", "down_to = -0.6")
+    text = text.replace(f"up_to = {doc['openloop']['up_to']}", "up_to = -0.45")
+    text = text.replace("[continuation]", "[continuation]\nmax_points = 2")
+    p = tmp_path / "small.rig.toml"
+    p.write_text(text)
+    return p
+
+
+def branch_numbers(out: Path) -> list[tuple]:
+    doc = json.loads((out / "branch.json").read_text())
+    return [(p["branch"], p["parameter"], p["A1_target"], p["A1"], p["omega"], p["stability"], p["evaluations"])
+            for p in doc["points"]]
+
+
+# ---- rig file ---------------------------------------------------------------------------------
+def test_rig_mismatches_are_reported_by_name(tyre_fmu):
+    doc = tomllib.loads(TYRE_RIG.read_text())
+    doc["signals"].update(input="psi", angle="yaw", parameter="a", record=["full_sliding", "nope"])
+    doc["start"]["Omega"] = 1.0
+    cfg = RigConfig.from_dict(doc)
+    problems = check_rig(cfg, PlantFMU(tyre_fmu))
+    text = "\n".join(problems)
+    assert "input 'psi': causality is 'output'" in text
+    assert "angle 'yaw': unknown variable" in text
+    assert "record 'nope': unknown variable" in text
+    assert "parameter 'a': variability is 'fixed', expected tunable" in text
+    assert "[start] 'Omega': causality is 'output'" in text
+    with pytest.raises(RigError):
+        Rig(cfg, tyre_fmu)
+
+
+def test_malformed_rig_file_lists_every_missing_field():
+    with pytest.raises(RigError) as e:
+        RigConfig.from_dict({"signals": {"angle": "x"}, "step": {"dt": -1}})
+    msg = str(e.value)
+    for word in ("input", "rate", "parameter", "dt=-1", "kp", "kd"):
+        assert word in msg
+
+
+def test_shipped_tyre_rig_fits_the_tyre_fmu(tyre_fmu):
+    cfg = RigConfig.from_toml(TYRE_RIG)
+    assert check_rig(cfg, PlantFMU(tyre_fmu)) == []
+
+
+# ---- failures ---------------------------------------------------------------------------------
+def test_step_failure_ends_the_evaluation_with_a_message_and_keeps_the_journal(hopf_fmu, tmp_path):
+    doc = tomllib.loads((EXAMPLE / "hopf_oscillator.rig.toml").read_text())
+    doc["kick"] = {"x0": 1e6}  # the cubic stiffness makes this explode within one step
+    cfg = RigConfig.from_dict(doc)
+    journal = Journal(tmp_path / "journal.jsonl")
+    service = EvaluationService(cfg, hopf_fmu, journal)
+    good = service.evaluate([EvalRequest(-0.5, 0.5, 0.0, 6.5)])[0]
+    bad = service.evaluate([EvalRequest(-0.5, 0.0, 0.0, 6.5, control=False, kick=True)])[0]
+    after = service.evaluate([EvalRequest(-0.4, 0.5, 0.0, 6.5)])[0]
+    service.close()
+    journal.close()
+    assert good.settled and after.settled
+    assert not bad.settled and "doStep failed" in bad.error and "non-finite" in bad.error
+    lines = [json.loads(x) for x in (tmp_path / "journal.jsonl").read_text().splitlines()]
+    assert [e["result"]["settled"] for e in lines] == [True, False, True]
+
+
+# ---- journal and resume -----------------------------------------------------------------------
+def test_killed_run_resumes_to_the_same_branch(hopf_fmu, tmp_path):
+    rig = small_rig(tmp_path, hopf_fmu)
+    ref_out = tmp_path / "ref"
+    run_trace(RigConfig.from_toml(rig), hopf_fmu, ref_out, progress=lambda m: None)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(rig), "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    journal = out / "journal.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline:  # kill mid-branch: after the sweep and some CBC evaluations
+        if journal.exists() and journal.read_text().count('"kind": "eval"') >= 40:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "branch.json").exists()
+    n_before = journal.read_text().count('"kind": "eval"')
+    assert subprocess.run(cmd + ["--resume"], capture_output=True).returncode == 0
+    assert branch_numbers(out) == branch_numbers(ref_out)
+    entries = [json.loads(x) for x in journal.read_text().splitlines()]
+    keys = [e["key"] for e in entries if e["kind"] == "eval"]
+    assert len(keys) == len(set(keys)) and len(keys) > n_before  # nothing redone, the rest done
+
+
+def test_parallel_and_serial_runs_give_identical_branches(hopf_fmu, tmp_path):
+    rig = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    run_trace(rig, hopf_fmu, tmp_path / "serial", progress=lambda m: None)
+    run_trace(rig, hopf_fmu, tmp_path / "parallel", workers=2, progress=lambda m: None)
+    assert branch_numbers(tmp_path / "serial") == branch_numbers(tmp_path / "parallel")
+    assert len(branch_numbers(tmp_path / "serial")) >= 5
+
+
+# ---- the tyre ---------------------------------------------------------------------------------
+def test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed(tyre_fmu, tmp_path):
+    from cbc_master.continuation import enter_unstable_branch, open_loop_sweep
+
+    cfg = RigConfig.from_toml(TYRE_RIG)
+    service = EvaluationService(cfg, tyre_fmu, Journal(tmp_path / "j.jsonl"))
+    sw = open_loop_sweep(service, 1.5, 0.1, 1.5, 1.5, 0.02)
+    p = enter_unstable_branch(service, sw.points[0], 0.1, 0.03, 6.0)
+    service.close()
+    V_cr = float(json.loads(subprocess.run([sys.executable, "-m", "tyre_caster.cli", "critical-speed", "--json"],
+                                           capture_output=True, text=True, check=True).stdout)["V_cr"])
+    assert p is not None and p.parameter < V_cr
+    assert p.stability == "unstable"
+    assert 0 < p.A1 < sw.points[0].A1
+    assert math.isfinite(p.records["full_sliding"]) and p.records["full_sliding"] == 0.0
