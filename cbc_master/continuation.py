@@ -102,11 +102,32 @@ def _bisect(service, last_alive, p_gone, alive, gate, n, points, progress) -> tu
     return (p_ok, p_gone)
 
 
-def confirm(service: EvaluationService, parameter: float, A1: float, A0: float, omega: float,
-            anchor: Anchor | None, release_periods: float, keep_series: bool = False) -> EvalResult:
-    """The accepted point's own evaluation, with a release probe for its stability label."""
-    return service.evaluate([EvalRequest(parameter, A1, A0, omega, anchor=anchor, release=release_periods,
-                                         keep_series=keep_series)])[0]
+@dataclass
+class Certificate:
+    """The accepted point's own evaluation and releases from just below and just above it."""
+
+    point: EvalResult
+    below: EvalResult
+    above: EvalResult
+    delta: float
+
+
+def certify(service: EvaluationService, parameter: float, A1: float, A0: float, omega: float,
+            anchor: Anchor | None, release_periods: float, keep_series: bool = False,
+            harmonics: int = 0) -> Certificate:
+    """Evaluate the accepted point and release the plant from both sides of it (one batch)."""
+    rel = float(service.cfg.continuation.get("certificate_delta", 0.03))
+    delta = max(rel * A1, float(service.cfg.continuation.get("certificate_delta_min", 1e-3)))
+    reqs = [EvalRequest(parameter, a, A0, omega, anchor=anchor, release=release_periods, keep_series=k,
+                        harmonics=harmonics)
+            for a, k in ((A1, keep_series), (max(A1 - delta, 0.0), False), (A1 + delta, False))]
+    main, below, above = service.evaluate(reqs)
+    return Certificate(main, below, above, delta)
+
+
+def _point(cert: Certificate, corrector: str, parameter: float, A1t: float, dc: Cost, note: str) -> PointRecord:
+    return make_point("cbc", corrector, parameter, A1t, cert.point, dc.evaluations, dc.sim_time, dc.wall_time,
+                      note=note, below=cert.below, above=cert.above, delta=cert.delta)
 
 
 def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
@@ -116,15 +137,16 @@ def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_
     solve for the unstable orbit's target amplitude (seed Sect. 4.1)."""
     corrector = corrector or SeedSurrogateCorrector()
     p = stable.parameter
-    anchor = Anchor(p, stable.A1, stable.A0, stable.omega, anchor_time)
+    K = corrector.harmonics
+    anchor = Anchor(p, stable.A1, stable.A0, stable.omega, anchor_time, K)
     c0 = service.cost.copy()
     A_hi = stable.A1
     A = stable.A1 - walk_step
     bracket = None
     while A > A1_floor:
-        r = service.evaluate([EvalRequest(p, A, stable.A0, stable.omega, anchor=anchor)])[0]
+        r = service.evaluate([EvalRequest(p, A, stable.A0, stable.omega, anchor=anchor, harmonics=K)])[0]
         if r.settled:
-            phi = A - r.A1
+            phi = corrector.phi(A, r)
             progress(f"entering unstable branch: A1_target={A:.5g} Phi={phi:+.3g}")
             if phi > 0:
                 bracket = (A, A_hi)
@@ -134,14 +156,12 @@ def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_
     if bracket is None:
         return None
     prob = Problem("amplitude", p, 0.5 * sum(bracket), max(half_width, 0.5 * (bracket[1] - bracket[0])),
-                   stable.A0, stable.omega, anchor, (A1_floor, stable.A1))
+                   stable.A0, stable.omega, anchor, (A1_floor, stable.A1), K)
     sol = corrector.solve(service, prob)
     if sol is None:
         return None
-    res = confirm(service, p, sol.value, stable.A0, stable.omega, anchor, release_periods)
-    dc = service.cost - c0
-    return make_point("cbc", corrector.name, p, sol.value, res, dc.evaluations, dc.sim_time, dc.wall_time,
-                      note="branch start from the stable orbit")
+    cert = certify(service, p, sol.value, stable.A0, stable.omega, anchor, release_periods, harmonics=K)
+    return _point(cert, corrector.name, p, sol.value, service.cost - c0, "branch start from the stable orbit")
 
 
 def trace(service: EvaluationService, start: list[PointRecord], direction: int, A1_step: float, A1_min: float,
@@ -169,17 +189,17 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
         else:
             centre = last.parameter
         centre = float(np.clip(centre, lo, hi))
-        anchor = Anchor(last.parameter, last.A1_target, last.A0, last.omega, anchor_time)
+        K = corrector.harmonics
+        anchor = Anchor(last.parameter, last.A1_target, last.A0, last.omega, anchor_time, K)
         c0 = service.cost.copy()
         sol = corrector.solve(service, Problem("parameter", centre, A1t, half_width, last.A0, last.omega, anchor,
-                                               (lo, hi)))
+                                               (lo, hi), K))
         if sol is None:
             reason = f"no root for A1_target={A1t:.5g} near {service.cfg.parameter}={centre:.5g}"
             break
-        res = confirm(service, sol.value, A1t, last.A0, last.omega, anchor, release_periods)
+        cert = certify(service, sol.value, A1t, last.A0, last.omega, anchor, release_periods, harmonics=K)
         dc = service.cost - c0
-        pt = make_point("cbc", corrector.name, sol.value, A1t, res, dc.evaluations, dc.sim_time, dc.wall_time,
-                        note=sol.note)
+        pt = _point(cert, corrector.name, sol.value, A1t, dc, sol.note)
         progress(f"CBC point {service.cfg.parameter}={pt.parameter:.5g} A1_target={A1t:.5g} A1={pt.A1:.5g} "
                  f"{pt.stability} ({dc.evaluations} evaluations, {dc.sim_time:.0f} s simulated)")
         pts.append(pt)
@@ -189,4 +209,4 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
     return new, reason
 
 
-__all__ = ["SweepResult", "open_loop_sweep", "enter_unstable_branch", "trace", "confirm", "Cost"]
+__all__ = ["SweepResult", "Certificate", "open_loop_sweep", "enter_unstable_branch", "trace", "certify"]

@@ -13,7 +13,7 @@ when no root lies inside.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -31,6 +31,8 @@ class Problem:
     omega: float
     anchor: Anchor | None
     bounds: tuple[float, float]   # admissible range of the unknown
+    harmonics: int = 0            # shape-matched target (control.py) when > 0
+    polished: bool = False        # already re-solved around a root found on a widened mesh
 
     @property
     def centre(self) -> float:
@@ -38,8 +40,9 @@ class Problem:
 
     def request(self, x: float) -> EvalRequest:
         if self.unknown == "parameter":
-            return EvalRequest(float(x), self.A1, self.A0, self.omega, anchor=self.anchor)
-        return EvalRequest(self.parameter, float(x), self.A0, self.omega, anchor=self.anchor)
+            return EvalRequest(float(x), self.A1, self.A0, self.omega, anchor=self.anchor, harmonics=self.harmonics)
+        return EvalRequest(self.parameter, float(x), self.A0, self.omega, anchor=self.anchor,
+                           harmonics=self.harmonics)
 
 
 @dataclass
@@ -51,7 +54,7 @@ class Solution:
     note: str = ""
 
 
-def cubic_root(xs: np.ndarray, ys: np.ndarray, centre: float, lo: float, hi: float, degree: int = 3) -> float | None:
+def poly_root(xs: np.ndarray, ys: np.ndarray, centre: float, lo: float, hi: float, degree: int = 3) -> float | None:
     """Real root of the least-squares polynomial through (xs, ys) in [lo, hi], nearest the centre."""
     if len(xs) < degree + 1:
         return None
@@ -68,19 +71,33 @@ def cubic_root(xs: np.ndarray, ys: np.ndarray, centre: float, lo: float, hi: flo
 
 class Corrector(ABC):
     name: str = "corrector"
+    harmonics: int = 0   # target harmonics the corrector's evaluations use (0: the seed's circle)
+
+    def phi(self, A1_target: float, result) -> float:
+        """Amplitude error Phi = target - response of the measure this corrector's target controls."""
+        return A1_target - (result.R_mean if self.harmonics else result.A1)
 
     @abstractmethod
     def solve(self, service: EvaluationService, problem: Problem) -> Solution | None:
         """Locate the open-loop orbit; None if there is no root near the guess."""
 
 
-class SeedSurrogateCorrector(Corrector):
-    """The seed's corrector: N-node uniform mesh, degree-M least-squares fit of Phi, root; widen if none."""
+class MeshCorrector(Corrector):
+    """A uniform mesh in the unknown, one evaluation per node, a least-squares polynomial of a
+    per-node residual and its root nearest the centre; the mesh widens when no root lies inside,
+    and a root found on a widened mesh is solved again on a mesh of the original width around it."""
 
-    name = "seed-surrogate"
+    nodes: int
+    degree: int
+    max_widen: int
+    widen_factor: float
 
-    def __init__(self, nodes: int = 7, degree: int = 3, max_widen: int = 3, widen_factor: float = 2.0):
-        self.nodes, self.degree, self.max_widen, self.widen_factor = nodes, degree, max_widen, widen_factor
+    def request(self, problem: Problem, x: float) -> EvalRequest:
+        return problem.request(x)
+
+    @abstractmethod
+    def residual(self, problem: Problem, x: float, result) -> float:
+        """The quantity whose zero is the open-loop orbit (NaN: unusable evaluation)."""
 
     def solve(self, service: EvaluationService, problem: Problem) -> Solution | None:
         half = problem.half_width
@@ -91,20 +108,94 @@ class SeedSurrogateCorrector(Corrector):
             lo = max(problem.centre - half, lo_b)
             hi = min(problem.centre + half, hi_b)
             mesh = np.linspace(lo, hi, self.nodes)
-            results = service.evaluate([problem.request(x) for x in mesh])
-            for x, r in zip(mesh, results):
-                if r.settled:
-                    A1t = problem.A1 if problem.unknown == "parameter" else x
-                    samples.append((float(x), A1t - r.A1))
+            for x, r in zip(mesh, service.evaluate([self.request(problem, x) for x in mesh])):
+                y = self.residual(problem, x, r) if r.settled else float("nan")
+                if np.isfinite(y):
+                    samples.append((float(x), y))
                 else:
                     unsettled += 1
             cur = [(x, y) for x, y in samples if lo <= x <= hi]
             if len(cur) > self.degree:
                 xs, ys = np.array(cur).T
-                root = cubic_root(xs, ys, problem.centre, lo, hi, self.degree)
+                root = poly_root(xs, ys, problem.centre, lo, hi, self.degree)
                 if root is not None:
+                    if attempt > 0 and not problem.polished:
+                        # a root from a widened mesh rests on a coarse fit: solve again around it
+                        field_ = "parameter" if problem.unknown == "parameter" else "A1"
+                        again = self.solve(service, replace(problem, polished=True, **{field_: root}))
+                        if again is not None:
+                            again.samples = samples + again.samples
+                            again.unsettled += unsettled
+                            return again
                     return Solution(root, self.name, samples, unsettled, f"mesh [{lo:.6g}, {hi:.6g}]")
             if lo <= lo_b and hi >= hi_b:
                 break
             half *= self.widen_factor
         return None
+
+
+class SeedSurrogateCorrector(MeshCorrector):
+    """The seed's corrector: N-node uniform mesh, degree-M least-squares fit of Phi, root; widen if none."""
+
+    name = "seed-surrogate"
+
+    def __init__(self, nodes: int = 7, degree: int = 3, max_widen: int = 3, widen_factor: float = 2.0):
+        self.nodes, self.degree, self.max_widen, self.widen_factor = nodes, degree, max_widen, widen_factor
+
+    def residual(self, problem: Problem, x: float, result) -> float:
+        return self.phi(problem.A1 if problem.unknown == "parameter" else x, result)
+
+
+class HarmonicTargetCorrector(SeedSurrogateCorrector):
+    """The seed's mesh and cubic on an unbiased zero problem: the target's shape follows the orbit
+    (K harmonics of its polar radius, a fixed point) and Phi = A1_target - mean radius, so at the
+    root the control torque vanishes along the whole orbit (control.py)."""
+
+    name = "harmonic-target"
+
+    def __init__(self, harmonics: int = 6, **kw):
+        super().__init__(**kw)
+        self.harmonics = harmonics
+
+
+class ReleaseTestCorrector(MeshCorrector):
+    """Hold the orbit with the controller, switch the control off, and locate where the open-loop
+    growth rate of the released motion changes sign.
+
+    Each mesh node is one evaluation: settle under control (from the step's warm-start anchor),
+    then run `release_periods` periods open loop and fit d ln(A1)/dt. The growth rate is fitted
+    against the unknown (parameter or target amplitude) and its root is taken as the open-loop
+    orbit: there the released motion neither grows nor decays. Works for any plant through the
+    same rig; with ``harmonics`` > 0 the orbit is held with the shape-matched target.
+    """
+
+    name = "release-test"
+
+    def __init__(self, nodes: int = 5, degree: int = 2, release_periods: float = 6.0, max_widen: int = 3,
+                 widen_factor: float = 2.0, harmonics: int = 0):
+        self.nodes, self.degree, self.release_periods = nodes, degree, release_periods
+        self.max_widen, self.widen_factor, self.harmonics = max_widen, widen_factor, harmonics
+
+    def request(self, problem: Problem, x: float) -> EvalRequest:
+        return replace(problem.request(x), release=self.release_periods)
+
+    def residual(self, problem: Problem, x: float, result) -> float:
+        from .records import growth_rate
+
+        return growth_rate(result)
+
+
+CORRECTORS = {
+    "seed": SeedSurrogateCorrector,
+    "harmonic": HarmonicTargetCorrector,
+    "release": ReleaseTestCorrector,
+    "release-harmonic": lambda: ReleaseTestCorrector(harmonics=6),
+}
+
+
+def make_corrector(name: str) -> Corrector:
+    """A corrector by its short name (see CORRECTORS)."""
+    try:
+        return CORRECTORS[name]()
+    except KeyError:
+        raise ValueError(f"corrector {name!r} not one of {sorted(CORRECTORS)}") from None

@@ -32,6 +32,7 @@ class Anchor:
     A0: float
     omega: float
     duration: float
+    harmonics: int = 0
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class EvalRequest:
     start: str = "auto"           # "auto": kick / anchor / cold start as above; "continue": run on from
                                   # the instance's current state (sweeps; never journaled as replayable)
     gate: tuple[int, float, float, float] | None = None  # (window, tol_amplitude, tol_omega, max_time)
+    harmonics: int = 0            # K > 0: shape-matched target with K harmonics (control.py)
 
     def key(self) -> str:
         return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()
@@ -78,6 +80,8 @@ class EvalResult:
     release_amplitudes: list[float] = field(default_factory=list)
     release_times: list[float] = field(default_factory=list)
     series: dict[str, list[float]] | None = None
+    R_mean: float = math.nan      # mean polar radius of the orbit (the harmonic target's zero problem)
+    shape: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -111,39 +115,41 @@ class Evaluator:
             vals[m["rate"]] = omega * A1
         return vals
 
-    def _start(self, req: EvalRequest) -> None:
+    def _start(self, req: EvalRequest) -> list[float]:
+        """Put the rig in the request's start state; returns the target shape to start from."""
         rig = self.rig
         if req.kick:
             rig.cold_start(req.parameter, dict(rig.cfg.kick))
-            return
+            return []
         if req.start == "continue" and rig.active:
             rig.set_parameter(req.parameter)
-            return
+            return []
         if req.anchor is None:
             rig.cold_start(req.parameter, self._on_orbit_values(req.A1, req.A0, req.omega))
-            return
+            return []
         if not rig.supports_snapshots:
             if not rig.active:  # running on from the last state
                 rig.cold_start(req.parameter, self._on_orbit_values(req.A1, req.A0, req.omega))
             rig.set_parameter(req.parameter)
-            return
+            return []
         a = req.anchor
-        state = self._anchors.get(a)
-        if state is None:
+        cached = self._anchors.get(a)
+        if cached is None:
             rig.cold_start(a.parameter, self._on_orbit_values(a.A1, a.A0, a.omega))
-            ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, a.A1, a.A0, a.omega)
+            ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, a.A1, a.A0, a.omega, shape=[0.0] * (2 * a.harmonics))
             t0 = rig.fmu.time
-            _run(rig, ctl, a.duration, None, track_fixed_point=True)
+            _run(rig, ctl, a.duration, None, track_fixed_point=True, harmonics=a.harmonics)
             self.anchor_sim_time += rig.fmu.time - t0
-            state = rig.fmu.get_state()
-            self._anchors[a] = state
+            cached = (rig.fmu.get_state(), list(ctl.shape))
+            self._anchors[a] = cached
             while len(self._anchors) > self.cache_size:
                 _, old = self._anchors.popitem(last=False)
-                rig.fmu.free_state(old)
+                rig.fmu.free_state(old[0])
         else:
             self._anchors.move_to_end(a)
-        rig.fmu.set_state(state)
+        rig.fmu.set_state(cached[0])
         rig.set_parameter(req.parameter)
+        return list(cached[1]) if a.harmonics == req.harmonics else []
 
     # ---- evaluation -----------------------------------------------------------------------------
     def evaluate(self, req: EvalRequest) -> EvalResult:
@@ -152,20 +158,25 @@ class Evaluator:
         sim0 = self.anchor_sim_time
         t_start = 0.0
         try:
-            self._start(req)
+            shape = self._start(req)
             t_start = rig.fmu.time
-            ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, req.A1, req.A0, req.omega, enabled=req.control)
+            if req.harmonics and len(shape) != 2 * req.harmonics:
+                shape = [0.0] * (2 * req.harmonics)
+            ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, req.A1, req.A0, req.omega, enabled=req.control,
+                                shape=shape if req.harmonics else [])
             gate = rig.cfg.measure
             if req.gate is not None:
                 w, tol_a, tol_w, tmax = req.gate
                 gate = replace(gate, window=int(w), tol_amplitude=tol_a, tol_omega=tol_w, max_time=tmax)
-            tracker, verdict = _run(rig, ctl, gate.max_time, gate, track_fixed_point=True)
+            tracker, verdict = _run(rig, ctl, gate.max_time, gate, track_fixed_point=True,
+                                    harmonics=req.harmonics)
         except (FMUStepError, ValueError) as e:
             sim = rig.fmu.time - t_start + self.anchor_sim_time - sim0
             rig.close()
             self._anchors.clear()
             return EvalResult.failed(str(e), sim, time.perf_counter() - w0)
         res = _result(rig, tracker, verdict)
+        res.shape = list(ctl.shape)
         if req.keep_series and verdict is not None:
             S = tracker.series(verdict.window[0].t0)
             names = ["t", "angle", "rate", "control", "target", "plant_torque", *rig.record_names]
@@ -183,9 +194,13 @@ class Evaluator:
         return res
 
 
-def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, track_fixed_point: bool):
-    """Closed (or open) loop for at most `duration`; stops early when the gate says settled."""
-    tracker = PeriodTracker()
+def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, track_fixed_point: bool, harmonics: int = 0):
+    """Closed (or open) loop for at most `duration`; stops early when the gate says settled.
+
+    After each whole period the target follows the measurement (fixed points): A0, omega and,
+    for a shape-matched target, the harmonics of the orbit's polar radius.
+    """
+    tracker = PeriodTracker(harmonics)
     dt = rig.cfg.dt
     n = int(math.ceil(duration / dt - 1e-9))
     verdict = None
@@ -203,6 +218,8 @@ def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, track_fixed_point:
             if track_fixed_point and ctl.enabled:
                 ctl.A0 = st.A0
                 ctl.omega = st.omega
+                if harmonics:
+                    ctl.shape = list(st.R_shape)
             if gate is not None:
                 verdict = steady_state(tracker.periods, gate)
                 if verdict is not None and verdict.settled:
@@ -232,4 +249,5 @@ def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:
         recs[name] = float(np.nanmean(vals)) if np.any(np.isfinite(vals)) else math.nan
     return EvalResult(settled, A1, A0, om, mean("peak"), spread, mean("u_rms"),
                       float(max(p.u_peak for p in window)), mean("u_psi"), mean("u_rate"), mean("plant_rms"),
-                      recs, 0.0, 0.0, len(tracker.periods), None if settled else "not settled within max_time")
+                      recs, 0.0, 0.0, len(tracker.periods), None if settled else "not settled within max_time",
+                      R_mean=mean("R_mean"))

@@ -32,6 +32,8 @@ class PeriodStats:
     u_rate: float        # ... in phase with the rate (the part that feeds or drains energy)
     plant_rms: float
     records: list[float] = field(default_factory=list)
+    R_mean: float = math.nan  # mean polar radius in the (angle - A0, rate/omega) plane
+    R_shape: list[float] = field(default_factory=list)  # its harmonics c_1, s_1, ... in the phase
 
     @property
     def omega(self) -> float:
@@ -42,7 +44,18 @@ def _trapz(y: np.ndarray, t: np.ndarray) -> float:
     return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t)))
 
 
-def analyse_period(S: np.ndarray, t0: float, t1: float) -> PeriodStats:
+def polar_harmonics(x: np.ndarray, v: np.ndarray, A0: float, omega: float, K: int) -> tuple[float, list[float]]:
+    """Least-squares mean and harmonics 1..K of the polar radius R(phi) of the orbit."""
+    phi = np.arctan2(v, omega * (x - A0))
+    R = np.hypot(x - A0, v / omega)
+    cols = [np.ones_like(phi)]
+    for k in range(1, K + 1):
+        cols += [np.cos(k * phi), np.sin(k * phi)]
+    coef, *_ = np.linalg.lstsq(np.column_stack(cols), R, rcond=None)
+    return float(coef[0]), [float(c) for c in coef[1:]]
+
+
+def analyse_period(S: np.ndarray, t0: float, t1: float, K: int = 0) -> PeriodStats:
     """Period statistics of samples S (rows: samples, columns as above) covering [t0, t1]."""
     t = S[:, T]
     inside = (t > t0) & (t < t1)
@@ -74,14 +87,16 @@ def analyse_period(S: np.ndarray, t0: float, t1: float) -> PeriodStats:
         records.append(float(np.mean(col[fin])) if fin.any() else math.nan)
     seg = S[inside, X]
     peak = 0.5 * (max(seg.max(), x[0], x[-1]) - min(seg.min(), x[0], x[-1])) if seg.size else 0.0
+    R_mean, R_shape = polar_harmonics(x[:-1], P[:-1, V], A0, 2 * math.pi / period, K)
     return PeriodStats(t0, period, A0, A1, peak, u_rms, float(np.max(np.abs(u))), u_psi, u_rate, plant_rms,
-                       records)
+                       records, R_mean, R_shape)
 
 
 class PeriodTracker:
     """Collects samples and closes a period at each upward zero crossing of the rate."""
 
-    def __init__(self) -> None:
+    def __init__(self, harmonics: int = 0) -> None:
+        self.harmonics = harmonics
         self.rows: list[list[float]] = []
         self.crossings: list[float] = []
         self.periods: list[PeriodStats] = []
@@ -102,7 +117,7 @@ class PeriodTracker:
             self._start = len(rows) - 2
             return None
         S = np.array(rows[self._start:])
-        st = analyse_period(S, self.crossings[-2], tc)
+        st = analyse_period(S, self.crossings[-2], tc, self.harmonics)
         self.periods.append(st)
         self._start = len(rows) - 2
         return st

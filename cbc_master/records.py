@@ -29,7 +29,10 @@ class PointRecord:
     peak: float
     stability: str                # "stable", "unstable" or "undetermined"
     stability_method: str
-    growth_rate: float            # open-loop growth rate of the release probe [1/s] (NaN if none)
+    growth_rate: float            # open-loop growth rate released from the point itself [1/s]
+    growth_below: float           # ... released from the held orbit at target A1 - delta
+    growth_above: float           # ... at target A1 + delta (signs: the orbit's stability)
+    certificate_delta: float
     residual: float               # A1_target - A1 at the accepted point
     u_rms: float
     u_peak: float
@@ -52,40 +55,45 @@ class PointRecord:
         return d
 
 
-def release_growth_rate(res: EvalResult) -> float:
-    """Growth rate of the departure from the orbit after the control is switched off.
+def growth_rate(res: EvalResult | None) -> float:
+    """Open-loop growth rate d ln(A1)/dt after the control is switched off [1/s].
 
-    The increments of the per-period amplitude of an exponential departure (or approach) scale
-    like exp(lambda t); lambda > 0 means the open-loop orbit is unstable.
+    Fitted over the release periods after the first (which still carries the switch-off
+    transient). NaN when there was no release or fewer than three usable periods.
     """
-    A = np.array(res.release_amplitudes)
-    t = np.array(res.release_times)
-    if A.size < 4:
+    if res is None or len(res.release_amplitudes) < 4:
         return math.nan
-    d = np.abs(np.diff(A))
-    tt = t[1:]
-    ok = d > 1e-7
-    if ok.sum() < 3:
+    A = np.array(res.release_amplitudes[1:])
+    t = np.array(res.release_times[1:])
+    if np.any(A <= 0):
         return math.nan
-    return float(np.polyfit(tt[ok], np.log(d[ok]), 1)[0])
+    return float(np.polyfit(t, np.log(A), 1)[0])
 
 
-def stability_from_release(rate: float) -> str:
-    if not math.isfinite(rate):
+def stability_from_certificate(g_below: float, g_above: float) -> str:
+    """Released just below and just above the orbit: departing on both sides means unstable."""
+    if not (math.isfinite(g_below) and math.isfinite(g_above)):
         return "undetermined"
-    return "unstable" if rate > 0 else "stable"
+    if g_above > 0 > g_below:
+        return "unstable"
+    if g_above < 0 < g_below:
+        return "stable"
+    return "undetermined"
 
 
 def make_point(branch: str, corrector: str, parameter: float, A1_target: float, res: EvalResult,
                evaluations: int, sim_time: float, wall_time: float, stability: str | None = None,
-               method: str = "", note: str = "") -> PointRecord:
-    rate = release_growth_rate(res)
+               method: str = "", note: str = "", below: EvalResult | None = None,
+               above: EvalResult | None = None, delta: float = math.nan) -> PointRecord:
+    g_below, g_above = growth_rate(below), growth_rate(above)
     if stability is None:
-        stability = stability_from_release(rate)
-        method = "release probe: sign of the growth rate of the open-loop departure"
+        stability = stability_from_certificate(g_below, g_above)
+        method = (f"release test on both sides of the orbit (targets A1 -/+ {delta:.3g}): "
+                  f"growth rates {g_below:+.3g} / {g_above:+.3g} 1/s")
     rel = lambda x: x / res.plant_rms if res.plant_rms and math.isfinite(res.plant_rms) else math.nan  # noqa: E731
     return PointRecord(branch, corrector, parameter, A1_target, res.A1, res.A0, res.omega, res.peak, stability,
-                       method, rate, A1_target - res.A1 if math.isfinite(A1_target) else math.nan, res.u_rms,
+                       method, growth_rate(res), g_below, g_above, delta,
+                       A1_target - res.A1 if math.isfinite(A1_target) else math.nan, res.u_rms,
                        res.u_peak, res.plant_rms, rel(res.u_rms), rel(res.u_peak), res.u_psi, res.u_rate,
                        res.settled, evaluations, sim_time, wall_time, dict(res.records), note)
 
