@@ -27,9 +27,12 @@ def _check(args) -> int:
 def _trace(args) -> int:
     from .run import run_trace
 
+    from .correctors import make_corrector
+
     cfg = RigConfig.from_toml(args.rig)
+    corrector = make_corrector(args.corrector) if args.corrector else None
     meta = run_trace(cfg, _fmu_path(args, cfg), args.out, resume=args.resume, workers=args.workers,
-                     scheduler=args.scheduler)
+                     scheduler=args.scheduler, corrector=corrector)
     print(f"{meta['evaluations']} plant evaluations, {meta['sim_time']:.0f} s simulated, "
           f"{meta['wall_time']:.0f} s wall; results in {args.out}")
     return 0
@@ -46,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--resume", action="store_true", help="continue a killed run from its journal")
     t.add_argument("--workers", type=int, default=1, help="worker processes for mesh evaluations")
     t.add_argument("--scheduler", help="Dask distributed scheduler address (instead of local workers)")
+    t.add_argument("--corrector", help="seed, harmonic, release or release-harmonic "
+                                       "(default: [continuation] corrector of the rig file, else seed)")
     c = sub.add_parser("check", help="check a rig file against an FMU and exit")
     c.add_argument("--fmu")
     c.add_argument("--rig", required=True)

@@ -110,6 +110,7 @@ class Certificate:
     below: EvalResult
     above: EvalResult
     delta: float
+    min_rate: float = 0.0
 
 
 def certify(service: EvaluationService, parameter: float, A1: float, A0: float, omega: float,
@@ -122,12 +123,12 @@ def certify(service: EvaluationService, parameter: float, A1: float, A0: float, 
                         harmonics=harmonics)
             for a, k in ((A1, keep_series), (max(A1 - delta, 0.0), False), (A1 + delta, False))]
     main, below, above = service.evaluate(reqs)
-    return Certificate(main, below, above, delta)
+    return Certificate(main, below, above, delta, float(service.cfg.continuation.get("certificate_min_rate", 0.0)))
 
 
 def _point(cert: Certificate, corrector: str, parameter: float, A1t: float, dc: Cost, note: str) -> PointRecord:
     return make_point("cbc", corrector, parameter, A1t, cert.point, dc.evaluations, dc.sim_time, dc.wall_time,
-                      note=note, below=cert.below, above=cert.above, delta=cert.delta)
+                      note=note, below=cert.below, above=cert.above, delta=cert.delta, min_rate=cert.min_rate)
 
 
 def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
@@ -164,48 +165,101 @@ def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_
     return _point(cert, corrector.name, p, sol.value, service.cost - c0, "branch start from the stable orbit")
 
 
+def _line_problem(a: PointRecord, b: PointRecord, ds: float, sp: float, sA: float, anchor: Anchor,
+                  K: int) -> Problem:
+    """Pseudo-arclength: predict along the secant of the last two points (in scaled (parameter,
+    amplitude) coordinates) and correct on the line through the prediction orthogonal to it."""
+    tp, tA = (b.parameter - a.parameter) / sp, (b.A1_target - a.A1_target) / sA
+    norm = math.hypot(tp, tA)
+    tp, tA = tp / norm, tA / norm
+    return Problem("line", b.parameter + ds * tp * sp, b.A1_target + ds * tA * sA, 0.5 * ds, b.A0, b.omega, anchor,
+                   (-2.0 * ds, 2.0 * ds), K, direction=(-tA * sp, tp * sA))
+
+
 def trace(service: EvaluationService, start: list[PointRecord], direction: int, A1_step: float, A1_min: float,
           A1_max: float, half_width: float, anchor_time: float, corrector: Corrector | None = None,
           release_periods: float = 6.0, max_points: int = 60, on_point: Callable[[PointRecord], None] | None = None,
-          progress: Progress = _quiet) -> tuple[list[PointRecord], str]:
-    """Step the target amplitude by direction*A1_step and solve for the parameter (seed Sect. 3.2).
+          progress: Progress = _quiet, arclength: bool = True,
+          parameter_window: tuple[float, float] | None = None,
+          points_after_fold: int = 10**9) -> tuple[list[PointRecord], str]:
+    """Continue the branch from the start point(s).
 
+    The first step (or every step with ``arclength=False``, the seed's Sect. 3.2) fixes the target
+    amplitude A1 + direction*A1_step and solves for the parameter with a secant predictor. Later
+    steps are pseudo-arclength steps in (parameter, amplitude), scaled by (half_width, A1_step),
+    which pass folds in either coordinate; a failed step is retried at half length twice, then,
+    at a corner, as a step of the parameter back the way it came with the amplitude unknown. The
+    trace stops `points_after_fold` points after the parameter has turned.
     Returns the new points and why the trace stopped.
     """
     corrector = corrector or SeedSurrogateCorrector()
+    K = corrector.harmonics
     pts = list(start)
     new: list[PointRecord] = []
     lo, hi = service.cfg.parameter_range
+    win_lo, win_hi = parameter_window or (lo, hi)
     reason = "max_points reached"
-    for _ in range(max_points):
+    ds = 1.0
+    turns = 0
+    after_fold = 0
+    while len(new) < max_points:
         last = pts[-1]
-        A1t = last.A1_target + direction * A1_step
-        if A1t < A1_min or A1t > A1_max:
-            reason = f"target amplitude limit reached ({A1t:.4g})"
-            break
-        if len(pts) >= 2 and pts[-1].A1_target != pts[-2].A1_target:
-            a, b = pts[-2], pts[-1]
-            centre = b.parameter + (b.parameter - a.parameter) / (b.A1_target - a.A1_target) * (A1t - b.A1_target)
-        else:
-            centre = last.parameter
-        centre = float(np.clip(centre, lo, hi))
-        K = corrector.harmonics
         anchor = Anchor(last.parameter, last.A1_target, last.A0, last.omega, anchor_time, K)
-        c0 = service.cost.copy()
-        sol = corrector.solve(service, Problem("parameter", centre, A1t, half_width, last.A0, last.omega, anchor,
-                                               (lo, hi), K))
-        if sol is None:
-            reason = f"no root for A1_target={A1t:.5g} near {service.cfg.parameter}={centre:.5g}"
+        if arclength and len(pts) >= 2:
+            prob = _line_problem(pts[-2], pts[-1], ds, half_width, A1_step, anchor, K)
+        else:
+            A1t = last.A1_target + direction * A1_step
+            if len(pts) >= 2 and pts[-1].A1_target != pts[-2].A1_target:
+                a, b = pts[-2], pts[-1]
+                centre = b.parameter + (b.parameter - a.parameter) / (b.A1_target - a.A1_target) * (A1t - b.A1_target)
+            else:
+                centre = last.parameter
+            prob = Problem("parameter", float(np.clip(centre, lo, hi)), A1t, half_width, last.A0, last.omega,
+                           anchor, (lo, hi), K)
+        p_pred, A_pred = prob.at(prob.centre)
+        if A_pred < A1_min or A_pred > A1_max:
+            reason = f"target amplitude limit reached ({A_pred:.4g})"
             break
-        cert = certify(service, sol.value, A1t, last.A0, last.omega, anchor, release_periods, harmonics=K)
+        if not win_lo <= p_pred <= win_hi:
+            reason = f"{service.cfg.parameter} left [{win_lo:.4g}, {win_hi:.4g}] ({p_pred:.4g})"
+            break
+        c0 = service.cost.copy()
+        sol = corrector.solve(service, prob)
+        if sol is None and prob.unknown == "line" and ds > 0.3:
+            ds *= 0.5
+            progress(f"no root at step length {2 * ds:.3g}; retrying at {ds:.3g}")
+            continue
+        if sol is None and prob.unknown == "line":
+            # a corner (the branch turns in both coordinates at a sharp fold): step the parameter
+            # back the way it came from and solve for the amplitude there
+            back = -math.copysign(1.0, pts[-1].parameter - pts[-2].parameter)
+            prob = Problem("amplitude", float(np.clip(last.parameter + back * half_width, lo, hi)), last.A1_target,
+                           A1_step, last.A0, last.omega, anchor, (A1_min, A1_max), K)
+            progress(f"turning point: solving for the amplitude at {service.cfg.parameter}={prob.parameter:.5g}")
+            sol = corrector.solve(service, prob)
+            turns += 1
+        if sol is None:
+            reason = f"no root near {service.cfg.parameter}={p_pred:.5g}, A1_target={A_pred:.5g}"
+            break
+        p_new, A1t = prob.at(sol.value)
+        cert = certify(service, p_new, A1t, last.A0, last.omega, anchor, release_periods, harmonics=K)
         dc = service.cost - c0
-        pt = _point(cert, corrector.name, sol.value, A1t, dc, sol.note)
+        pt = _point(cert, corrector.name, p_new, A1t, dc, sol.note)
         progress(f"CBC point {service.cfg.parameter}={pt.parameter:.5g} A1_target={A1t:.5g} A1={pt.A1:.5g} "
                  f"{pt.stability} ({dc.evaluations} evaluations, {dc.sim_time:.0f} s simulated)")
+        if len(pts) >= 2 and (pt.parameter - pts[-1].parameter) * (pts[-1].parameter - pts[-2].parameter) < 0:
+            progress(f"the parameter turned: fold near {service.cfg.parameter}={pts[-1].parameter:.5g}")
+            after_fold = max(after_fold, 1)
+        elif after_fold:
+            after_fold += 1
         pts.append(pt)
         new.append(pt)
+        ds = min(1.0, ds * 1.5)
         if on_point:
             on_point(pt)
+        if after_fold > points_after_fold:
+            reason = f"{points_after_fold} points past the fold"
+            break
     return new, reason
 
 

@@ -23,7 +23,10 @@ from .service import EvaluationService
 
 @dataclass
 class Problem:
-    unknown: str                  # "parameter" or "amplitude"
+    """unknown "parameter": solve for the parameter at target A1; "amplitude": for the target at
+    the parameter; "line": for x on the line (parameter, A1) + x * direction (pseudo-arclength)."""
+
+    unknown: str                  # "parameter", "amplitude" or "line"
     parameter: float              # value (or centre, if unknown)
     A1: float                     # target amplitude (or centre, if unknown)
     half_width: float
@@ -33,16 +36,28 @@ class Problem:
     bounds: tuple[float, float]   # admissible range of the unknown
     harmonics: int = 0            # shape-matched target (control.py) when > 0
     polished: bool = False        # already re-solved around a root found on a widened mesh
+    direction: tuple[float, float] = (0.0, 0.0)  # (d parameter, d A1) per unit x, for "line"
 
     @property
     def centre(self) -> float:
-        return self.parameter if self.unknown == "parameter" else self.A1
+        return {"parameter": self.parameter, "amplitude": self.A1, "line": 0.0}[self.unknown]
+
+    def at(self, x: float) -> tuple[float, float]:
+        """(parameter, target amplitude) of the unknown's value x."""
+        if self.unknown == "parameter":
+            return float(x), self.A1
+        if self.unknown == "amplitude":
+            return self.parameter, float(x)
+        return self.parameter + x * self.direction[0], self.A1 + x * self.direction[1]
+
+    def recentred(self, x: float) -> "Problem":
+        p, a = self.at(x)
+        return replace(self, parameter=p, A1=a, polished=True,
+                       bounds=(self.bounds[0] - x, self.bounds[1] - x) if self.unknown == "line" else self.bounds)
 
     def request(self, x: float) -> EvalRequest:
-        if self.unknown == "parameter":
-            return EvalRequest(float(x), self.A1, self.A0, self.omega, anchor=self.anchor, harmonics=self.harmonics)
-        return EvalRequest(self.parameter, float(x), self.A0, self.omega, anchor=self.anchor,
-                           harmonics=self.harmonics)
+        p, a = self.at(x)
+        return EvalRequest(p, a, self.A0, self.omega, anchor=self.anchor, harmonics=self.harmonics)
 
 
 @dataclass
@@ -121,9 +136,10 @@ class MeshCorrector(Corrector):
                 if root is not None:
                     if attempt > 0 and not problem.polished:
                         # a root from a widened mesh rests on a coarse fit: solve again around it
-                        field_ = "parameter" if problem.unknown == "parameter" else "A1"
-                        again = self.solve(service, replace(problem, polished=True, **{field_: root}))
+                        again = self.solve(service, problem.recentred(root))
                         if again is not None:
+                            if problem.unknown == "line":
+                                again.value += root
                             again.samples = samples + again.samples
                             again.unsettled += unsettled
                             return again
@@ -143,7 +159,7 @@ class SeedSurrogateCorrector(MeshCorrector):
         self.nodes, self.degree, self.max_widen, self.widen_factor = nodes, degree, max_widen, widen_factor
 
     def residual(self, problem: Problem, x: float, result) -> float:
-        return self.phi(problem.A1 if problem.unknown == "parameter" else x, result)
+        return self.phi(problem.at(x)[1], result)
 
 
 class HarmonicTargetCorrector(SeedSurrogateCorrector):

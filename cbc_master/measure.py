@@ -152,6 +152,7 @@ def steady_state(periods: list[PeriodStats], cfg: MeasureSettings) -> GateVerdic
     dA0 = abs(mean(last, "A0") - mean(prev, "A0"))
     om = mean(last, "omega")
     dom = abs(om - mean(prev, "omega")) / om
-    settled = dA1 < cfg.tol_amplitude and dA0 < cfg.tol_amplitude and dom < cfg.tol_omega
+    tol = cfg.tol_amplitude + cfg.tol_relative * mean(last, "A1")
+    settled = dA1 < tol and dA0 < tol and dom < cfg.tol_omega
     spread = float(np.std([p.A1 for p in last]))
     return GateVerdict(settled, mean(last, "A1"), mean(last, "A0"), om, spread, last)

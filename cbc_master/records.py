@@ -70,9 +70,11 @@ def growth_rate(res: EvalResult | None) -> float:
     return float(np.polyfit(t, np.log(A), 1)[0])
 
 
-def stability_from_certificate(g_below: float, g_above: float) -> str:
-    """Released just below and just above the orbit: departing on both sides means unstable."""
-    if not (math.isfinite(g_below) and math.isfinite(g_above)):
+def stability_from_certificate(g_below: float, g_above: float, min_rate: float = 0.0) -> str:
+    """Released just below and just above the orbit: departing on both sides means unstable.
+
+    Rates smaller than `min_rate` [1/s] in magnitude are taken as noise (undetermined)."""
+    if not (math.isfinite(g_below) and math.isfinite(g_above)) or min(abs(g_below), abs(g_above)) <= min_rate:
         return "undetermined"
     if g_above > 0 > g_below:
         return "unstable"
@@ -84,10 +86,10 @@ def stability_from_certificate(g_below: float, g_above: float) -> str:
 def make_point(branch: str, corrector: str, parameter: float, A1_target: float, res: EvalResult,
                evaluations: int, sim_time: float, wall_time: float, stability: str | None = None,
                method: str = "", note: str = "", below: EvalResult | None = None,
-               above: EvalResult | None = None, delta: float = math.nan) -> PointRecord:
+               above: EvalResult | None = None, delta: float = math.nan, min_rate: float = 0.0) -> PointRecord:
     g_below, g_above = growth_rate(below), growth_rate(above)
     if stability is None:
-        stability = stability_from_certificate(g_below, g_above)
+        stability = stability_from_certificate(g_below, g_above, min_rate)
         method = (f"release test on both sides of the orbit (targets A1 -/+ {delta:.3g}): "
                   f"growth rates {g_below:+.3g} / {g_above:+.3g} 1/s")
     rel = lambda x: x / res.plant_rms if res.plant_rms and math.isfinite(res.plant_rms) else math.nan  # noqa: E731

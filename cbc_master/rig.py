@@ -29,6 +29,7 @@ class MeasureSettings:
 
     window: int = 4              # periods per averaging window
     tol_amplitude: float = 2e-4  # settled when window means of A1, A0 change less than this
+    tol_relative: float = 0.0    # ... plus this fraction of A1 (orbits that never settle exactly)
     tol_omega: float = 1e-3      # ... and omega changes less than this (relative)
     max_time: float = 40.0       # simulated seconds before an evaluation is declared unsettled
     skip: int = 2                # first periods ignored (transient)

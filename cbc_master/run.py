@@ -5,6 +5,7 @@ be called from Python with the same effect (tests do).
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import sys
 import time
@@ -13,11 +14,11 @@ from pathlib import Path
 from typing import Callable
 
 from .continuation import enter_unstable_branch, open_loop_sweep, trace
-from .correctors import Corrector, SeedSurrogateCorrector
+from .correctors import Corrector
 from .journal import Journal
 from .plots import bifurcation_plot
 from .records import PointRecord, write_branch
-from .rig import RigConfig
+from .rig import RigConfig, RigError
 from .service import EvaluationService
 
 
@@ -45,8 +46,19 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     journal = Journal(out / "journal.jsonl", resume=resume)
+    rig_id = hashlib.sha1(repr(cfg).encode()).hexdigest()
+    first = journal.find("meta")
+    if first is None:
+        journal.append({"kind": "meta", "rig": rig_id, "fmu": str(fmu)})
+    elif first["rig"] != rig_id:
+        journal.close()
+        raise RigError([f"--resume: the rig settings differ from those of the journal in {out} "
+                        "(resume with the same rig file, or start a new run)"])
     service = EvaluationService(cfg, fmu, journal, workers=workers, scheduler=scheduler)
-    corrector = corrector or SeedSurrogateCorrector()
+    if corrector is None:
+        from .correctors import make_corrector
+
+        corrector = make_corrector(str(cfg.continuation.get("corrector", "seed")))
     c = cfg.continuation
     t0 = time.perf_counter()
     try:
@@ -67,9 +79,13 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                 A1_max = float(c.get("A1_max", 1.1 * max(p.A1 for p in stable)))
                 n = max_points or int(c.get("max_points", 60))
                 for direction, name in ((-1, "down"), (+1, "up")):
+                    ol = cfg.openloop
+                    window = (float(ol.get("down_to", -math.inf)), float(ol.get("up_to", math.inf)))
                     new, why = trace(service, [p0], direction, float(c["A1_step"]), float(c["A1_min"]), A1_max,
                                      float(c["dV"]), float(c["anchor_time"]), corrector, max_points=n,
-                                     progress=progress)
+                                     progress=progress, arclength=bool(c.get("arclength", True)),
+                                     parameter_window=window,
+                                     points_after_fold=int(c.get("points_after_fold", 10**9)))
                     points += new
                     reasons[name] = why
                     progress(f"trace {name}: {why}")

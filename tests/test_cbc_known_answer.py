@@ -77,7 +77,7 @@ def test_unstable_orbits_match_shooting(unstable_points):
         small = ref.cycles(p.parameter)[0]
         assert p.A1 == pytest.approx(small[0], rel=0.03)
         assert p.omega == pytest.approx(small[1], rel=0.03)
-        assert p.stability == "unstable" and p.growth_rate > 0
+        assert p.stability == "unstable" and p.growth_above > 0 > p.growth_below
         assert p.settled and abs(p.residual) < 1e-3
     # the descent moves towards the Hopf point at mu = 0
     mus = [p.parameter for p in unstable_points]
