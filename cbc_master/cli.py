@@ -38,6 +38,14 @@ def _trace(args) -> int:
     return 0
 
 
+def _reproduce(args) -> int:
+    from .study import reproduce
+
+    n = reproduce(args.rig, args.out, quick=args.quick, resume=args.resume, workers=args.workers)
+    print(f"study done in {n['wall_time']:.0f} s; report: {args.out}/report.md")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="cbc-master",
                                  description="Control-based continuation of periodic orbits of a plant FMU")
@@ -51,12 +59,18 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--scheduler", help="Dask distributed scheduler address (instead of local workers)")
     t.add_argument("--corrector", help="seed, harmonic, release or release-harmonic "
                                        "(default: [continuation] corrector of the rig file, else seed)")
+    r = sub.add_parser("reproduce", help="the whole study of the rig's [study] section (the paper's results)")
+    r.add_argument("--rig", default="fmu_src/tyre_caster.rig.toml", help="rig file with a [study] section")
+    r.add_argument("--out", default="results", help="output folder (default: results)")
+    r.add_argument("--quick", action="store_true", help="coarse version for CI (the rig's [study.quick])")
+    r.add_argument("--resume", action="store_true", help="continue an interrupted study")
+    r.add_argument("--workers", type=int, default=2)
     c = sub.add_parser("check", help="check a rig file against an FMU and exit")
     c.add_argument("--fmu")
     c.add_argument("--rig", required=True)
     args = ap.parse_args(argv)
     try:
-        return {"trace": _trace, "check": _check}[args.cmd](args)
+        return {"trace": _trace, "check": _check, "reproduce": _reproduce}[args.cmd](args)
     except RigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

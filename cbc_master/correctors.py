@@ -188,9 +188,9 @@ class ReleaseTestCorrector(MeshCorrector):
     name = "release-test"
 
     def __init__(self, nodes: int = 5, degree: int = 2, release_periods: float = 6.0, max_widen: int = 3,
-                 widen_factor: float = 2.0, harmonics: int = 0):
+                 widen_factor: float = 2.0, harmonics: int = 0, skip: int = 1):
         self.nodes, self.degree, self.release_periods = nodes, degree, release_periods
-        self.max_widen, self.widen_factor, self.harmonics = max_widen, widen_factor, harmonics
+        self.max_widen, self.widen_factor, self.harmonics, self.skip = max_widen, widen_factor, harmonics, skip
 
     def request(self, problem: Problem, x: float) -> EvalRequest:
         return replace(problem.request(x), release=self.release_periods)
@@ -198,7 +198,7 @@ class ReleaseTestCorrector(MeshCorrector):
     def residual(self, problem: Problem, x: float, result) -> float:
         from .records import growth_rate
 
-        return growth_rate(result)
+        return growth_rate(result, self.skip)
 
 
 CORRECTORS = {

@@ -52,6 +52,7 @@ class EvalRequest:
                                   # the instance's current state (sweeps; never journaled as replayable)
     gate: tuple[int, float, float, float] | None = None  # (window, tol_amplitude, tol_omega, max_time)
     harmonics: int = 0            # K > 0: shape-matched target with K harmonics (control.py)
+    start_values: tuple[tuple[str, float], ...] = ()  # extra start values of a cold start (kick runs)
 
     def key(self) -> str:
         return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()
@@ -119,7 +120,7 @@ class Evaluator:
         """Put the rig in the request's start state; returns the target shape to start from."""
         rig = self.rig
         if req.kick:
-            rig.cold_start(req.parameter, dict(rig.cfg.kick))
+            rig.cold_start(req.parameter, {**rig.cfg.kick, **dict(req.start_values)})
             return []
         if req.start == "continue" and rig.active:
             rig.set_parameter(req.parameter)

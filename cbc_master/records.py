@@ -47,6 +47,7 @@ class PointRecord:
     wall_time: float
     records: dict[str, float] = field(default_factory=dict)
     note: str = ""
+    seq: int = 0                  # position along the traced branch (start 0, towards the Hopf point < 0)
 
     def flat(self) -> dict:
         d = asdict(self)
@@ -55,16 +56,16 @@ class PointRecord:
         return d
 
 
-def growth_rate(res: EvalResult | None) -> float:
+def growth_rate(res: EvalResult | None, skip: int = 1) -> float:
     """Open-loop growth rate d ln(A1)/dt after the control is switched off [1/s].
 
-    Fitted over the release periods after the first (which still carries the switch-off
+    Fitted over the release periods after the first `skip` (which still carry the switch-off
     transient). NaN when there was no release or fewer than three usable periods.
     """
-    if res is None or len(res.release_amplitudes) < 4:
+    if res is None or len(res.release_amplitudes) < skip + 3:
         return math.nan
-    A = np.array(res.release_amplitudes[1:])
-    t = np.array(res.release_times[1:])
+    A = np.array(res.release_amplitudes[skip:])
+    t = np.array(res.release_times[skip:])
     if np.any(A <= 0):
         return math.nan
     return float(np.polyfit(t, np.log(A), 1)[0])

@@ -55,6 +55,7 @@ class RigConfig:
     measure: MeasureSettings = field(default_factory=MeasureSettings)
     continuation: dict = field(default_factory=dict)
     openloop: dict = field(default_factory=dict)
+    study: dict = field(default_factory=dict)
     fmu: str | None = None
     source: str = "<dict>"
 
@@ -98,6 +99,7 @@ class RigConfig:
                    kick=dict(doc.get("kick", {})), on_orbit_start=dict(doc.get("on_orbit_start", {})),
                    parameter_range=(float(rng[0]), float(rng[1])), measure=measure,
                    continuation=dict(doc.get("continuation", {})), openloop=dict(doc.get("openloop", {})),
+                   study=dict(doc.get("study", {})),
                    fmu=doc.get("fmu", {}).get("path"), source=source)
 
 

@@ -86,6 +86,8 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                                      progress=progress, arclength=bool(c.get("arclength", True)),
                                      parameter_window=window,
                                      points_after_fold=int(c.get("points_after_fold", 10**9)))
+                    for i, p in enumerate(new, start=1):
+                        p.seq = direction * i
                     points += new
                     reasons[name] = why
                     progress(f"trace {name}: {why}")

@@ -1,0 +1,296 @@
+"""The whole study of a rig's plant in one command: build, linear boundary, branches, separatrix
+cross-check, orbit figures, report (``cbc-master reproduce``).
+
+Why configuration: the master still knows nothing about the plant. The rig file's [study] section
+names the command that builds the FMU, the command that prints the linear critical parameter
+(JSON with the keys ``V_cr`` and ``omega``), the start value bisected in the separatrix test,
+the outputs that bound the sliding regions, and the seed's statements the report compares with.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .evaluation import EvalRequest
+from .journal import Journal
+from .plots import draw_branch, orbit_figure, plt
+from .records import PointRecord, read_branch, write_branch
+from .rig import RigConfig, RigError
+from .run import run_trace, stderr_progress
+from .service import EvaluationService
+
+
+def _resolve(cfg: RigConfig, arg: str) -> str:
+    base = Path(cfg.source).parent
+    if arg == "{python}":
+        return sys.executable
+    p = base / arg
+    return str(p.resolve()) if (arg.startswith(".") or "/" in arg) and not arg.startswith("-") else arg
+
+
+def ensure_fmu(cfg: RigConfig, progress: Callable[[str], None]) -> Path:
+    """Build the FMU with the study's build command when it is missing or older than its sources."""
+    st = cfg.study
+    fmu = Path(cfg.fmu)
+    inputs = [Path(_resolve(cfg, s)) for s in st.get("build_inputs", [])]
+    newest = max((f.stat().st_mtime for p in inputs for f in ([p] if p.is_file() else p.rglob("*.py"))),
+                 default=0.0)
+    if fmu.exists() and fmu.stat().st_mtime >= newest:
+        return fmu
+    cmd = [_resolve(cfg, a) for a in st.get("build_command", [])]
+    if not cmd:
+        raise RigError([f"FMU {fmu} missing and the rig file's [study] has no build_command"])
+    progress(f"building the FMU: {' '.join(cmd)}")
+    subprocess.run(cmd, check=True, cwd=Path(cfg.source).parent, stdout=subprocess.DEVNULL)
+    return fmu
+
+
+def linear_boundary(cfg: RigConfig) -> dict:
+    cmd = [_resolve(cfg, a) for a in cfg.study["critical_command"]]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out)
+
+
+def separatrix(service: EvaluationService, parameter: float, start_name: str, lo: float, hi: float,
+               stable_A1: float, duration: float, bisections: int) -> dict:
+    """Bisect the initial value `start_name` between a run that decays and one that reaches the
+    stable cycle (the seed's experiment, Sect. 4.2)."""
+    gate = (4, 1e-9, 1e-9, duration)  # never 'settled': run the full duration, judge the end
+
+    def grows(w: float) -> bool:
+        r = service.evaluate([EvalRequest(parameter, 0.0, 0.0, 1.0, control=False, kick=True, gate=gate,
+                                          start="continue", start_values=((start_name, w),))])[0]
+        return r.periods > 0 and r.A1 > 0.5 * stable_A1
+
+    if grows(lo) or not grows(hi):
+        return {"parameter": parameter, "lo": lo, "hi": hi, "bracketed": False}
+    for _ in range(bisections):
+        mid = 0.5 * (lo + hi)
+        if grows(mid):
+            hi = mid
+        else:
+            lo = mid
+    return {"parameter": parameter, "lo": lo, "hi": hi, "bracketed": True}
+
+
+def extrapolate_to_zero_amplitude(A: list[float], V: list[float]) -> tuple[float, float]:
+    """Parameter at zero amplitude from the lowest branch points: (sqrt model, quadratic in A).
+
+    Why sqrt(A): at small amplitude the rear sliding region grows like sqrt(A), so the nonlinear
+    part of the tyre force is of order A^(3/2), and the amplitude equation lambda(V) A ~ c A^(3/2)
+    gives A ~ (V_cr - V)^2, i.e. V = V_cr + c1 sqrt(A) + c2 A. The quadratic is shown for contrast.
+    """
+    if len(A) < 3:
+        return math.nan, math.nan
+    a, v = np.asarray(A), np.asarray(V)
+    sqrt_model = np.linalg.lstsq(np.column_stack([np.ones_like(a), np.sqrt(a), a]), v, rcond=None)[0][0]
+    return float(sqrt_model), float(np.polyval(np.polyfit(a, v, 2), 0.0))
+
+
+def branch_order(points: list[PointRecord]) -> list[PointRecord]:
+    """CBC points in order along the traced branch, from the Hopf end."""
+    return sorted((p for p in points if p.branch == "cbc"), key=lambda p: p.seq)
+
+
+def _unstable_side(points: list[PointRecord]) -> list[PointRecord]:
+    """CBC points between the Hopf end and the fold (smallest parameter along the branch)."""
+    cbc = branch_order(points)
+    if not cbc:
+        return []
+    return cbc[: int(np.argmin([p.parameter for p in cbc])) + 1]
+
+
+def _interp(points: list[PointRecord], parameter: float, attr: str) -> float:
+    pts = sorted(points, key=lambda p: p.parameter)
+    xs = [p.parameter for p in pts]
+    if not xs or not xs[0] <= parameter <= xs[-1]:
+        return math.nan
+    return float(np.interp(parameter, xs, [getattr(p, attr) for p in pts]))
+
+
+def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume: bool = False, workers: int = 2,
+              progress: Callable[[str], None] = stderr_progress) -> dict:
+    t_start = time.perf_counter()
+    cfg = RigConfig.from_toml(rig_path)
+    if quick and cfg.study.get("quick"):
+        q = cfg.study["quick"]
+        cfg = replace(cfg, openloop={**cfg.openloop, **q.get("openloop", {})},
+                      continuation={**cfg.continuation, **q.get("continuation", {})},
+                      study={**cfg.study, **{k: v for k, v in q.items() if k not in ("openloop", "continuation")}})
+    st = cfg.study
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    fmu = ensure_fmu(cfg, progress)
+    lin = linear_boundary(cfg)
+    progress(f"linear boundary: {cfg.parameter}_cr = {lin['V_cr']:.6g}, omega = {lin['omega']:.5g} rad/s")
+    work = out / "run"
+    meta = run_trace(cfg, fmu, work, resume=resume, workers=workers, progress=progress)
+    _, points = read_branch(work / "branch.json")
+
+    # ---- separatrix cross-check and orbits, on the local rig --------------------------------------
+    journal = Journal(out / "study-journal.jsonl")
+    service = EvaluationService(cfg, fmu, journal)
+    stable = [p for p in points if p.branch == "stable-openloop"]
+    unstable = _unstable_side(points)
+    sep = []
+    for V in st.get("separatrix_parameters", []):
+        A_s = _interp(stable, V, "A1")
+        if not math.isfinite(A_s):
+            continue
+        lo, hi = st.get("separatrix_range", [0.0, 1.0])
+        r = separatrix(service, float(V), st["separatrix_start"], float(lo), float(hi), A_s,
+                       float(st.get("separatrix_time", 15.0)), int(st.get("separatrix_bisections", 8)))
+        r["cbc_A1"] = _interp(unstable, V, "A1")
+        r["cbc_rate_amplitude"] = _interp(unstable, V, "A1") * _interp(unstable, V, "omega")
+        sep.append(r)
+        progress(f"separatrix at {cfg.parameter}={V}: initial {st['separatrix_start']} in "
+                 f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
+    orbits = []
+    K = int(cfg.continuation.get("harmonics", 6)) if cfg.continuation.get("corrector") in ("harmonic",) else 0
+    for label, V, kind in st.get("orbits", []):
+        if kind == "stable":
+            req = EvalRequest(float(V), 0.0, 0.0, 1.0, control=False, kick=True, keep_series=True,
+                              gate=(8, 2e-3, 5e-3, 60.0), start="continue")
+            caption = f"stable, open loop, {cfg.parameter}={V}"
+        else:
+            near = min(unstable, key=lambda p: abs(p.parameter - V), default=None)
+            if near is None:
+                continue
+            req = EvalRequest(near.parameter, near.A1_target, near.A0, near.omega, keep_series=True, harmonics=K)
+            caption = f"unstable, CBC, {cfg.parameter}={near.parameter:.4g}"
+        r = service.evaluate([req])[0]
+        if r.series:
+            orbits.append((label, r.series, caption, r))
+    service.close()
+    journal.close()
+
+    # ---- figures ------------------------------------------------------------------------------------
+    scale, unit = float(st.get("angle_scale", 1.0)), str(st.get("angle_unit", ""))
+    fold_ol = meta["fold_bracket_open_loop"][0][0] if meta["fold_bracket_open_loop"] else math.nan
+    fold_cbc = min((p.parameter for p in unstable), default=math.nan)
+    marks = {f"{cfg.parameter}_cr (linear)": lin["V_cr"], "fold (open loop)": fold_ol}
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
+    draw_branch(axes[0], points, f"{cfg.parameter}", scale, unit, marks=marks)
+    draw_branch(axes[1], points, f"{cfg.parameter}", scale, unit, marks=marks, rate_axis=True)
+    axes[0].set_title("angle amplitude (the seed's Fig. 5)", fontsize=10)
+    axes[1].set_title("rate amplitude (the axis of the seed's Fig. 6)", fontsize=10)
+    for r in sep:
+        if r["bracketed"]:
+            axes[1].errorbar([r["parameter"]], [scale * 0.5 * (r["lo"] + r["hi"])],
+                             yerr=[[scale * 0.5 * (r["hi"] - r["lo"])]], fmt="kx", capsize=3,
+                             label="separatrix (initial rate)" if r is sep[0] else None)
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "bifurcation.png", dpi=130)
+    plt.close(fig)
+    regions = st.get("map")
+    if orbits:
+        orbit_figure([(lab, s, cap) for lab, s, cap, _ in orbits], out / "orbits.png", scale, unit, regions)
+    write_branch(points, out, "bifurcation", {**meta, "linear": lin, "separatrix": sep})
+
+    # ---- numbers for the report ---------------------------------------------------------------------
+    cbc = [p for p in points if p.branch == "cbc"]
+    fold_pt = min(unstable, key=lambda p: p.parameter) if unstable else None
+    lowest = min(unstable, key=lambda p: p.A1) if unstable else None
+    low = sorted(unstable, key=lambda p: p.A1)[:4]
+    V0, V0_poly = extrapolate_to_zero_amplitude([p.A1 for p in low], [p.parameter for p in low])
+    full_key = (regions or {}).get("full")
+    first_full = None
+    if full_key:
+        # along the branch from the Hopf point: the unstable side up to the fold, then beyond it
+        with_full = [p for p in branch_order(points) if p.records.get(full_key, 0) > 0]
+        first_full = with_full[0] if with_full else None
+    numbers = {
+        "V_cr": lin["V_cr"], "omega_cr": lin["omega"], "fold_open_loop_bracket": meta["fold_bracket_open_loop"],
+        "fold_cbc": fold_cbc, "fold_A1": fold_pt.A1 if fold_pt else math.nan,
+        "lowest_unstable_A1": lowest.A1 if lowest else math.nan,
+        "lowest_unstable_parameter": lowest.parameter if lowest else math.nan,
+        "extrapolated_zero_amplitude": V0, "extrapolated_zero_amplitude_polynomial": V0_poly,
+        "separatrix": sep,
+        "first_full_sliding": None if first_full is None else {"parameter": first_full.parameter,
+                                                                "A1": first_full.A1},
+        "points_cbc": len(cbc), "points_open_loop": len(points) - len(cbc),
+        "evals_per_point": float(np.mean([p.evaluations for p in cbc])) if cbc else math.nan,
+        "sim_per_point": float(np.mean([p.sim_time for p in cbc])) if cbc else math.nan,
+        "wall_per_point": float(np.mean([p.wall_time for p in cbc])) if cbc else math.nan,
+        "orbits": [{"label": lab, "parameter": r.records and None, "omega": r.omega, "A1": r.A1} for lab, _, _, r in
+                   orbits],
+        "wall_time": time.perf_counter() - t_start, "quick": quick, "corrector": meta["corrector"],
+    }
+    (out / "numbers.json").write_text(json.dumps(numbers, indent=1, default=float, allow_nan=True))
+    (out / "report.md").write_text(_report(cfg, numbers, points, scale, unit, rig_path, quick))
+    progress(f"study written to {out} in {numbers['wall_time']:.0f} s")
+    return numbers
+
+
+def _git_commit() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True).stdout.strip()
+        return head + (" (with uncommitted changes)" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)"
+
+
+def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, unit: str, rig_path, quick) -> str:
+    seed = cfg.study.get("seed", {})
+    P = cfg.parameter
+    f = lambda x, d=4: "n/a" if x is None or not math.isfinite(x) else f"{x:.{d}g}"  # noqa: E731
+    lines = [f"# {cfg.study.get('title', 'Study')}", "",
+             f"Produced by `cbc-master reproduce --rig {rig_path}{' --quick' if quick else ''}` at commit "
+             f"`{_git_commit()}`, corrector `{n['corrector']}`, wall time {n['wall_time']:.0f} s.", "",
+             "| quantity | this run | the seed |", "|---|---|---|"]
+    fo = n["fold_open_loop_bracket"]
+    fold_ol = fo[0] if fo else [math.nan, math.nan]
+    rows = [
+        ("linear critical speed", f"{P}_cr = {f(n['V_cr'], 6)}, f = {f(n['omega_cr'] / 2 / math.pi)} Hz",
+         seed.get("critical_speed", "")),
+        ("fold, open loop (cycle alive / gone)", f"{f(fold_ol[0], 5)} / {f(fold_ol[1], 5)}", seed.get("fold", "")),
+        ("fold, CBC branch (smallest parameter)",
+         f"{P} = {f(n['fold_cbc'], 5)}, A1 = {f(scale * n['fold_A1'])} {unit}; differs from the open-loop "
+         f"fold by {f(100 * (n['fold_cbc'] / fold_ol[0] - 1), 2)} %", seed.get("fold", "")),
+        ("bistable range", f"{f(fold_ol[0], 4)} < {P} < {f(n['V_cr'], 4)}", seed.get("bistable", "")),
+        ("full sliding first appears (first CBC point along the branch from the Hopf point with full sliding)",
+         "none" if not n["first_full_sliding"] else
+         f"{P} = {f(n['first_full_sliding']['parameter'], 5)}, A1 = {f(scale * n['first_full_sliding']['A1'])} "
+         f"{unit} (fold A1 = {f(scale * n['fold_A1'])} {unit})", seed.get("full_sliding", "")),
+        ("lowest unstable amplitude reached",
+         f"A1 = {f(scale * n['lowest_unstable_A1'])} {unit} at {P} = {f(n['lowest_unstable_parameter'], 5)} "
+         f"({f(100 * n['lowest_unstable_A1'] / n['fold_A1'], 3)} % of the fold amplitude)",
+         seed.get("near_hopf", "")),
+        ("unstable branch extrapolated to zero amplitude (V = V0 + c1 sqrt(A1) + c2 A1 through the 4 lowest "
+         "points; a quadratic in A1 for contrast)",
+         f"{P}0 = {f(n['extrapolated_zero_amplitude'], 5)} ({f(100 * (n['extrapolated_zero_amplitude'] / n['V_cr'] - 1), 2)}"
+         f" % from {P}_cr); quadratic: {f(n['extrapolated_zero_amplitude_polynomial'], 5)}", "the branch emerges at a "
+         "shallow angle (Sect. 5)"),
+        ("cost per CBC point", f"{f(n['evals_per_point'], 3)} evaluations, {f(n['sim_per_point'], 3)} s simulated, "
+                               f"{f(n['wall_per_point'], 3)} s wall", seed.get("cost", "")),
+    ]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    lines += ["", "## Orbits (orbits.png)", "", "| orbit | A1 | frequency |", "|---|---|---|"]
+    for o in n["orbits"]:
+        lines.append(f"| {o['label']} | {f(scale * o['A1'])} {unit} | {f(o['omega'] / 2 / math.pi)} Hz |")
+    lines += ["", "## Separatrix cross-check (the seed's Sect. 4.2)", "",
+              f"Open-loop runs from the initial value `{cfg.study.get('separatrix_start')}` (all else at rest), "
+              "bisected between a run that decays and one that reaches the stable cycle; compared with the rate "
+              "amplitude omega*A1 of the CBC orbit at the same parameter.", "",
+              f"| {P} | critical initial rate | CBC orbit rate amplitude | ratio |", "|---|---|---|---|"]
+    for r in n["separatrix"]:
+        mid = 0.5 * (r["lo"] + r["hi"])
+        lines.append(f"| {r['parameter']} | {f(mid)} ± {f(0.5 * (r['hi'] - r['lo']), 2)} | "
+                     f"{f(r['cbc_rate_amplitude'])} | {f(mid / r['cbc_rate_amplitude'], 3)} |")
+    lines += ["", "Files: `bifurcation.csv`, `bifurcation.json` (every point with the master's per-point record), "
+              "`bifurcation.png`, `orbits.png`, `numbers.json`, `run/` (the trace's journal and branch files)."]
+    notes = cfg.study.get("notes", [])
+    if notes:
+        lines += ["", "## Notes", ""] + [f"- {x}" for x in notes]
+    return "\n".join(lines) + "\n"
