@@ -60,16 +60,17 @@ def draw_branch(ax, points: list[PointRecord], parameter: str, scale: float = 1.
     ax.legend(fontsize=8, loc="best")
 
 
-def orbit_figure(orbits: list[tuple[str, dict, str]], path: str | Path, scale: float = 1.0, unit: str = "",
+def orbit_figure(orbits: list[tuple[str, dict, str, float]], path: str | Path, scale: float = 1.0, unit: str = "",
                  regions: dict | None = None) -> Path:
-    """Per orbit (label, series, caption): phase portrait with the control target, time profile,
-    and, when ``regions`` names the boundary outputs, a map of the sliding regions over one period.
+    """Per orbit (label, series, caption, period): phase portrait with the control target, time
+    profile, and, when ``regions`` names the boundary outputs, a map of the sliding regions; the
+    time axes show one period.
 
     ``regions``: {"front": name, "rear": name, "split": name, "full": name, "half_length": a}.
     """
     rows = 3 if regions else 2
     fig, axes = plt.subplots(rows, len(orbits), figsize=(4.2 * len(orbits), 3.1 * rows), squeeze=False)
-    for j, (label, s, caption) in enumerate(orbits):
+    for j, (label, s, caption, period) in enumerate(orbits):
         t = np.asarray(s["t"]) - s["t"][0]
         x, v, xt = (scale * np.asarray(s[k]) for k in ("angle", "rate", "target"))
         ax = axes[0, j]
@@ -87,12 +88,14 @@ def orbit_figure(orbits: list[tuple[str, dict, str]], path: str | Path, scale: f
         ax.plot(t, x, color="tab:blue", lw=1.2, label="angle")
         if np.any(np.asarray(s["control"]) != 0):
             ax.plot(t, xt, "k--", lw=0.9, label="target")
-        ax.set_xlabel("time in the recorded window [s]")
+        ax.set_xlabel("time over one period [s]")
         ax.set_ylabel(f"angle [{unit}]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper right")
+        ax.set_xlim(0, period)
         if regions:
             _region_map(axes[2, j], t, s, regions)
+            axes[2, j].set_xlim(0, period)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)
@@ -114,6 +117,6 @@ def _region_map(ax, t: np.ndarray, s: dict, r: dict) -> None:
     ax.plot(t, xR, color="tab:red", lw=1.0, label="x_R")
     ax.plot(t, x2, color="tab:green", lw=1.0, label="x_R2")
     ax.set_ylim(-1, 1)
-    ax.set_xlabel("time in the recorded window [s]")
+    ax.set_xlabel("time over one period [s]")
     ax.set_ylabel("x / a  (grey: sliding)")
     ax.legend(fontsize=7, loc="upper right", ncol=2)

@@ -99,7 +99,7 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         plot = cfg.continuation.get("plot", {})
         bifurcation_plot(points, out / "bifurcation.png", cfg.parameter, float(plot.get("scale", 1.0)),
                          str(plot.get("unit", "")),
-                         marks={f"fold (open loop)": lost[0][0] if lost else math.nan})
+                         marks={"fold (open loop)": lost[0][0] if lost else math.nan})
         progress(f"wrote {out / 'branch.csv'}, {out / 'branch.json'}, {out / 'bifurcation.png'}")
         return meta
     finally:

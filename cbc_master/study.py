@@ -193,7 +193,8 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     plt.close(fig)
     regions = st.get("map")
     if orbits:
-        orbit_figure([(lab, s, cap) for lab, s, cap, _ in orbits], out / "orbits.png", scale, unit, regions)
+        orbit_figure([(lab, s, cap, 2 * math.pi / r.omega) for lab, s, cap, r in orbits], out / "orbits.png", scale,
+                     unit, regions)
     write_branch(points, out, "bifurcation", {**meta, "linear": lin, "separatrix": sep})
 
     # ---- numbers for the report ---------------------------------------------------------------------
@@ -221,8 +222,8 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
         "evals_per_point": float(np.mean([p.evaluations for p in cbc])) if cbc else math.nan,
         "sim_per_point": float(np.mean([p.sim_time for p in cbc])) if cbc else math.nan,
         "wall_per_point": float(np.mean([p.wall_time for p in cbc])) if cbc else math.nan,
-        "orbits": [{"label": lab, "parameter": r.records and None, "omega": r.omega, "A1": r.A1} for lab, _, _, r in
-                   orbits],
+        "orbits": [{"label": lab, "caption": cap, "omega": r.omega, "A1": r.A1,
+                    "full_sliding": r.records.get(full_key) if full_key else None} for lab, _, cap, r in orbits],
         "wall_time": time.perf_counter() - t_start, "quick": quick, "corrector": meta["corrector"],
     }
     (out / "numbers.json").write_text(json.dumps(numbers, indent=1, default=float, allow_nan=True))
@@ -276,9 +277,12 @@ def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, un
                                f"{f(n['wall_per_point'], 3)} s wall", seed.get("cost", "")),
     ]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
-    lines += ["", "## Orbits (orbits.png)", "", "| orbit | A1 | frequency |", "|---|---|---|"]
+    lines += ["", "## Orbits (orbits.png)", "", "| orbit | where | A1 | frequency | time in full sliding |",
+              "|---|---|---|---|---|"]
     for o in n["orbits"]:
-        lines.append(f"| {o['label']} | {f(scale * o['A1'])} {unit} | {f(o['omega'] / 2 / math.pi)} Hz |")
+        fs = o.get("full_sliding")
+        lines.append(f"| {o['label']} | {o['caption']} | {f(scale * o['A1'])} {unit} | {f(o['omega'] / 2 / math.pi)} Hz "
+                     f"| {'n/a' if fs is None else f'{100 * fs:.1f} %'} |")
     lines += ["", "## Separatrix cross-check (the seed's Sect. 4.2)", "",
               f"Open-loop runs from the initial value `{cfg.study.get('separatrix_start')}` (all else at rest), "
               "bisected between a run that decays and one that reaches the stable cycle; compared with the rate "

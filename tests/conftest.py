@@ -15,3 +15,18 @@ def tyre_fmu(tmp_path_factory) -> Path:
     finally:
         sys.path.remove(str(ROOT))
     return build_fmu.build(tmp_path_factory.mktemp("fmu"))
+
+
+EXAMPLE = ROOT / "docs" / "examples" / "hopf_oscillator"
+
+
+@pytest.fixture(scope="session")
+def hopf_fmu(tmp_path_factory) -> Path:
+    """The known-answer example plant (subcritical Hopf + fold of cycles), built once."""
+    sys.path.insert(0, str(EXAMPLE))
+    try:
+        import build
+        return build.build(tmp_path_factory.mktemp("hopf"))
+    finally:
+        sys.path.remove(str(EXAMPLE))
+        sys.modules.pop("build", None)

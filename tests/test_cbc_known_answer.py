@@ -1,30 +1,14 @@
 """The master on a known-answer plant (subcritical Hopf + fold of cycles) against shooting."""
 import math
-import sys
-from pathlib import Path
 
+import hopf_reference as ref
 import pytest
+from conftest import EXAMPLE
 
 from cbc_master.continuation import enter_unstable_branch, open_loop_sweep, trace
 from cbc_master.journal import Journal
 from cbc_master.rig import RigConfig
 from cbc_master.service import EvaluationService
-
-sys.path.insert(0, str(Path(__file__).parent))
-import hopf_reference as ref  # noqa: E402
-
-EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "examples" / "hopf_oscillator"
-
-
-@pytest.fixture(scope="module")
-def hopf_fmu(tmp_path_factory):
-    sys.path.insert(0, str(EXAMPLE))
-    try:
-        import build
-        return build.build(tmp_path_factory.mktemp("hopf"))
-    finally:
-        sys.path.remove(str(EXAMPLE))
-        sys.modules.pop("build", None)
 
 
 @pytest.fixture(scope="module")

@@ -18,20 +18,11 @@ from cbc_master.rig import Rig, RigConfig, RigError, check_rig
 from cbc_master.run import run_trace
 from cbc_master.service import EvaluationService
 
-ROOT = Path(__file__).resolve().parents[1]
-EXAMPLE = ROOT / "docs" / "examples" / "hopf_oscillator"
+from conftest import EXAMPLE, ROOT
+
 TYRE_RIG = ROOT / "fmu_src" / "tyre_caster.rig.toml"
 
 
-@pytest.fixture(scope="module")
-def hopf_fmu(tmp_path_factory):
-    sys.path.insert(0, str(EXAMPLE))
-    try:
-        import build
-        return build.build(tmp_path_factory.mktemp("hopf"))
-    finally:
-        sys.path.remove(str(EXAMPLE))
-        sys.modules.pop("build", None)
 
 
 def small_rig(tmp_path: Path, fmu: Path) -> Path:

@@ -1,8 +1,7 @@
 """Issue 6 on the known-answer plant: unbiased correctors against shooting, and the seed's bias."""
-import sys
-from pathlib import Path
-
+import hopf_reference as ref
 import pytest
+from conftest import EXAMPLE
 
 from cbc_master.continuation import enter_unstable_branch, open_loop_sweep, trace
 from cbc_master.correctors import make_corrector
@@ -10,23 +9,11 @@ from cbc_master.journal import Journal
 from cbc_master.rig import RigConfig
 from cbc_master.service import EvaluationService
 
-sys.path.insert(0, str(Path(__file__).parent))
-import hopf_reference as ref  # noqa: E402
-
-EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "examples" / "hopf_oscillator"
-
 
 @pytest.fixture(scope="module")
-def service(tmp_path_factory):
-    sys.path.insert(0, str(EXAMPLE))
-    try:
-        import build
-        fmu = build.build(tmp_path_factory.mktemp("hopf"))
-    finally:
-        sys.path.remove(str(EXAMPLE))
-        sys.modules.pop("build", None)
+def service(hopf_fmu, tmp_path_factory):
     cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
-    s = EvaluationService(cfg, fmu, Journal(tmp_path_factory.mktemp("j") / "journal.jsonl"))
+    s = EvaluationService(cfg, hopf_fmu, Journal(tmp_path_factory.mktemp("j") / "journal.jsonl"))
     yield s
     s.close()
 
