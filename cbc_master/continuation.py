@@ -231,8 +231,9 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             continue
         if sol is None and prob.unknown == "line":
             # a corner (the branch turns in both coordinates at a sharp fold): step the parameter
-            # back the way it came from and solve for the amplitude there
-            back = -math.copysign(1.0, pts[-1].parameter - pts[-2].parameter)
+            # away from the fold (back the way it came, unless it has turned already) and solve
+            # for the amplitude there
+            back = math.copysign(1.0, pts[-1].parameter - pts[-2].parameter) * (1 if after_fold else -1)
             prob = Problem("amplitude", float(np.clip(last.parameter + back * half_width, lo, hi)), last.A1_target,
                            A1_step, last.A0, last.omega, anchor, (A1_min, A1_max), K)
             progress(f"turning point: solving for the amplitude at {service.cfg.parameter}={prob.parameter:.5g}")

@@ -201,11 +201,58 @@ class ReleaseTestCorrector(MeshCorrector):
         return growth_rate(result, self.skip)
 
 
+class SecantCorrector(Corrector):
+    """Cheaper than a mesh where the zero problem is smooth: two evaluations either side of the
+    prediction (one parallel batch), then secant steps on Phi until it is below `tol`, on the
+    shape-matched target. Where that fails (non-smooth or noisy Phi, e.g. full-sliding orbits near a
+    fold) it falls back to the harmonic-target mesh corrector, and says so in the solution."""
+
+    name = "secant"
+
+    def __init__(self, harmonics: int = 6, tol: float = 2e-5, max_evals: int = 6):
+        self.harmonics, self.tol, self.max_evals = harmonics, tol, max_evals
+
+    def solve(self, service: EvaluationService, problem: Problem) -> Solution | None:
+        sol = self._secant(service, problem)
+        if sol is not None:
+            return sol
+        sol = HarmonicTargetCorrector(self.harmonics).solve(service, problem)
+        if sol is not None:
+            sol.note = f"secant failed, mesh fallback: {sol.note}"
+        return sol
+
+    def _secant(self, service: EvaluationService, problem: Problem) -> Solution | None:
+        h = 0.25 * problem.half_width
+        lo_b, hi_b = problem.bounds
+        c = problem.centre
+        xs = [max(c - h, lo_b), min(c + h, hi_b)]
+        samples: list[tuple[float, float]] = []
+        for x, r in zip(xs, service.evaluate([problem.request(x) for x in xs])):
+            if r.settled:
+                samples.append((float(x), self.phi(problem.at(x)[1], r)))
+        while len(samples) >= 2 and len(samples) < self.max_evals:
+            (x0, f0), (x1, f1) = sorted(samples, key=lambda s: abs(s[1]))[:2]
+            if f1 == f0:
+                return None
+            x = x1 - f1 * (x1 - x0) / (f1 - f0)
+            if not lo_b <= x <= hi_b or abs(x - c) > 4 * problem.half_width:
+                return None
+            r = service.evaluate([problem.request(x)])[0]
+            if not r.settled:
+                return None
+            f = self.phi(problem.at(x)[1], r)
+            samples.append((float(x), f))
+            if abs(f) < self.tol:
+                return Solution(float(x), self.name, samples, 0, f"secant, {len(samples)} evaluations")
+        return None
+
+
 CORRECTORS = {
     "seed": SeedSurrogateCorrector,
     "harmonic": HarmonicTargetCorrector,
     "release": ReleaseTestCorrector,
     "release-harmonic": lambda: ReleaseTestCorrector(harmonics=6),
+    "secant": SecantCorrector,
 }
 
 

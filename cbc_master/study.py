@@ -19,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 
+from .correctors import make_corrector
 from .evaluation import EvalRequest
 from .journal import Journal
 from .plots import draw_branch, orbit_figure, plt
@@ -154,7 +155,7 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
         progress(f"separatrix at {cfg.parameter}={V}: initial {st['separatrix_start']} in "
                  f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
     orbits = []
-    K = int(cfg.continuation.get("harmonics", 6)) if cfg.continuation.get("corrector") in ("harmonic",) else 0
+    K = make_corrector(str(cfg.continuation.get("corrector", "seed"))).harmonics  # hold as the trace did
     for label, V, kind in st.get("orbits", []):
         if kind == "stable":
             req = EvalRequest(float(V), 0.0, 0.0, 1.0, control=False, kick=True, keep_series=True,
