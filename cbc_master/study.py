@@ -228,28 +228,30 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
         "wall_time": time.perf_counter() - t_start, "quick": quick, "corrector": meta["corrector"],
     }
     (out / "numbers.json").write_text(json.dumps(numbers, indent=1, default=float, allow_nan=True))
-    (out / "report.md").write_text(_report(cfg, numbers, points, scale, unit, rig_path, quick))
+    (out / "report.md").write_text(_report(cfg, numbers, points, scale, unit, rig_path, quick, _git_commit(out)))
     progress(f"study written to {out} in {numbers['wall_time']:.0f} s")
     return numbers
 
 
-def _git_commit() -> str:
+def _git_commit(out: Path) -> str:
+    """HEAD, flagged when tracked files other than the output folder differ from it."""
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                f":(exclude){out.resolve()}"], capture_output=True, text=True).stdout.strip()
         return head + (" (with uncommitted changes)" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown (not a git checkout)"
 
 
-def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, unit: str, rig_path, quick) -> str:
+def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, unit: str, rig_path, quick,
+            commit: str) -> str:
     seed = cfg.study.get("seed", {})
     P = cfg.parameter
     f = lambda x, d=4: "n/a" if x is None or not math.isfinite(x) else f"{x:.{d}g}"  # noqa: E731
     lines = [f"# {cfg.study.get('title', 'Study')}", "",
              f"Produced by `cbc-master reproduce --rig {rig_path}{' --quick' if quick else ''}` at commit "
-             f"`{_git_commit()}`, corrector `{n['corrector']}`, wall time {n['wall_time']:.0f} s.", "",
+             f"`{commit}`, corrector `{n['corrector']}`, wall time {n['wall_time']:.0f} s.", "",
              "| quantity | this run | the seed |", "|---|---|---|"]
     fo = n["fold_open_loop_bracket"]
     fold_ol = fo[0] if fo else [math.nan, math.nan]
