@@ -201,6 +201,54 @@ class ReleaseTestCorrector(MeshCorrector):
         return growth_rate(result, self.skip)
 
 
+class ReleaseBisectionCorrector(Corrector):
+    """Release test by classification: hold the orbit (shape-matched target), switch the control
+    off for `release_periods` periods, and call the run growing or decaying by the sign of
+    ln(A_end / A_start); bisect the unknown between a growing and a decaying release. The sign is
+    decided by which side of the orbit's stable manifold the released state lies, which a long
+    run reads off without fitting a rate (the seed's experimental separatrix test, under control)."""
+
+    name = "release-bisection"
+
+    def __init__(self, harmonics: int = 6, release_periods: float = 15.0, bisections: int = 9,
+                 max_widen: int = 3):
+        self.harmonics, self.release_periods = harmonics, release_periods
+        self.bisections, self.max_widen = bisections, max_widen
+
+    def _sign(self, service: EvaluationService, problem: Problem, xs: list[float]) -> list[float]:
+        reqs = [replace(problem.request(x), release=self.release_periods) for x in xs]
+        out = []
+        for r in service.evaluate(reqs):
+            A = r.release_amplitudes
+            out.append(float(np.sign(np.log(A[-1] / A[1]))) if r.settled and len(A) > 3 and A[1] > 0 and A[-1] > 0
+                       else float("nan"))
+        return out
+
+    def solve(self, service: EvaluationService, problem: Problem) -> Solution | None:
+        lo_b, hi_b = problem.bounds
+        half = problem.half_width
+        for _ in range(self.max_widen + 1):
+            lo, hi = max(problem.centre - half, lo_b), min(problem.centre + half, hi_b)
+            s_lo, s_hi = self._sign(service, problem, [lo, hi])
+            if np.isfinite(s_lo) and np.isfinite(s_hi) and s_lo != s_hi:
+                break
+            half *= 2.0
+        else:
+            return None
+        samples = [(lo, s_lo), (hi, s_hi)]
+        for _ in range(self.bisections):
+            mid = 0.5 * (lo + hi)
+            (s_mid,) = self._sign(service, problem, [mid])
+            if not np.isfinite(s_mid):
+                break
+            samples.append((mid, s_mid))
+            if s_mid == s_lo:
+                lo = mid
+            else:
+                hi = mid
+        return Solution(0.5 * (lo + hi), self.name, samples, 0, f"release bisection, bracket [{lo:.6g}, {hi:.6g}]")
+
+
 class SecantCorrector(Corrector):
     """Cheaper than a mesh where the zero problem is smooth: two evaluations either side of the
     prediction (one parallel batch), then secant steps on Phi until it is below `tol`, on the
@@ -253,6 +301,7 @@ CORRECTORS = {
     "release": ReleaseTestCorrector,
     "release-harmonic": lambda: ReleaseTestCorrector(harmonics=6),
     "secant": SecantCorrector,
+    "release-bisection": ReleaseBisectionCorrector,
 }
 
 

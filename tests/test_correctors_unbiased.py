@@ -23,11 +23,11 @@ def stable_start(service):
     return open_loop_sweep(service, -0.5, 0.1, -0.5, -0.5, 0.05).points[0]
 
 
-def run_up(service, stable_start, name, arclength, n):
+def run_up(service, stable_start, name, arclength, n, step=0.08):
     corr = make_corrector(name)
     c = service.cfg.continuation
     p0 = enter_unstable_branch(service, stable_start, 0.1, c["dA"], c["anchor_time"], corr)
-    new, _ = trace(service, [p0], +1, 0.08, 0.08, 1.4, c["dV"], c["anchor_time"], corr, max_points=n,
+    new, _ = trace(service, [p0], +1, step, 0.08, 1.4, c["dV"], c["anchor_time"], corr, max_points=n,
                    arclength=arclength)
     return [p0, *new]
 
@@ -71,8 +71,20 @@ def test_seed_corrector_is_visibly_biased_near_the_fold(service, stable_start):
     assert near and max(rel_error_unstable(p) for p in near) > 0.015
 
 
-def test_release_test_corrector_locates_unstable_orbits(service, stable_start):
-    """Measured accuracy of the release test: within 2.5 % here (the harmonic target does better)."""
+def test_release_bisection_finds_unstable_orbits_within_1_percent_near_the_fold(service, stable_start):
+    pts = run_up(service, stable_start, "release-bisection", False, 6, step=0.06)
+    assert all(p.corrector == "release-bisection" for p in pts)
+    unstable = [p for p in pts if len(ref.cycles(p.parameter)) == 2]
+    assert len(unstable) >= 4
+    for p in unstable:
+        assert rel_error_unstable(p) < 0.01
+        assert p.stability == "unstable"
+    mu_fold = ref.fold()
+    assert any(abs(p.parameter / mu_fold - 1) < 0.02 for p in unstable)  # close to the fold, still < 1 %
+
+
+def test_release_rate_fit_corrector_locates_unstable_orbits(service, stable_start):
+    """The rate-fit variant of the release test, measured: within 2.5 % here (less accurate)."""
     pts = run_up(service, stable_start, "release-harmonic", False, 3)
     assert all(p.corrector == "release-test" for p in pts)
     for p in pts:
