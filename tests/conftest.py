@@ -20,13 +20,17 @@ def tyre_fmu(tmp_path_factory) -> Path:
 EXAMPLE = ROOT / "docs" / "examples" / "hopf_oscillator"
 
 
-@pytest.fixture(scope="session")
-def hopf_fmu(tmp_path_factory) -> Path:
-    """The known-answer example plant (subcritical Hopf + fold of cycles), built once."""
+def build_hopf(out: Path, with_state: bool = True) -> Path:
     sys.path.insert(0, str(EXAMPLE))
     try:
         import build
-        return build.build(tmp_path_factory.mktemp("hopf"))
+        return build.build(out, with_state=with_state)
     finally:
         sys.path.remove(str(EXAMPLE))
         sys.modules.pop("build", None)
+
+
+@pytest.fixture(scope="session")
+def hopf_fmu(tmp_path_factory) -> Path:
+    """The known-answer example plant (subcritical Hopf + fold of cycles), built once."""
+    return build_hopf(tmp_path_factory.mktemp("hopf"))

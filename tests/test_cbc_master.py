@@ -9,6 +9,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import hopf_reference
 import pytest
 
 from cbc_master.evaluation import EvalRequest
@@ -18,7 +19,7 @@ from cbc_master.rig import Rig, RigConfig, RigError, check_rig
 from cbc_master.run import run_trace
 from cbc_master.service import EvaluationService
 
-from conftest import EXAMPLE, ROOT
+from conftest import EXAMPLE, ROOT, build_hopf
 
 TYRE_RIG = ROOT / "fmu_src" / "tyre_caster.rig.toml"
 
@@ -90,6 +91,24 @@ def test_step_failure_ends_the_evaluation_with_a_message_and_keeps_the_journal(h
     assert not bad.settled and "doStep failed" in bad.error and "non-finite" in bad.error
     lines = [json.loads(x) for x in (tmp_path / "journal.jsonl").read_text().splitlines()]
     assert [e["result"]["settled"] for e in lines] == [True, False, True]
+
+
+# ---- FMUs without state snapshots -------------------------------------------------------------
+def test_fmu_without_state_support_runs_on_and_refuses_parallel(tmp_path):
+    from cbc_master.continuation import enter_unstable_branch, open_loop_sweep
+
+    fmu = build_hopf(tmp_path, with_state=False)
+    cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
+    service = EvaluationService(cfg, fmu, Journal(tmp_path / "j.jsonl"))
+    assert not service.rig.supports_snapshots
+    sw = open_loop_sweep(service, -0.5, 0.1, -0.5, -0.5, 0.05)
+    assert sw.lost_between == []  # no bisection without snapshots, and nothing lost here
+    p = enter_unstable_branch(service, sw.points[0], 0.1, 0.05, 5.0)  # warm starts by running on
+    service.close()
+    assert p is not None and p.stability == "unstable"
+    assert p.A1 == pytest.approx(hopf_reference.cycles(-0.5)[0][0], rel=0.03)
+    with pytest.raises(RuntimeError, match="snapshots"):
+        EvaluationService(cfg, fmu, None, workers=2)
 
 
 # ---- journal and resume -----------------------------------------------------------------------

@@ -7,13 +7,14 @@ HERE = Path(__file__).resolve().parent
 SCRIPT = HERE / "hopf_oscillator_slave_shimmyexample.py"
 
 
-def build(out_dir: Path = HERE) -> Path:
+def build(out_dir: Path = HERE, with_state: bool = True) -> Path:
+    """Build the FMU; ``with_state=False`` declares no FMU-state support (tests the master's fallback)."""
     from pythonfmu.builder import FmuBuilder
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    fmu = FmuBuilder.build_FMU(SCRIPT, dest=out_dir / "HopfOscillator.fmu", canGetAndSetFMUstate=True,
-                               canSerializeFMUstate=True)
+    fmu = FmuBuilder.build_FMU(SCRIPT, dest=out_dir / "HopfOscillator.fmu", canGetAndSetFMUstate=with_state,
+                               canSerializeFMUstate=with_state)
     sys.modules.pop(SCRIPT.stem, None)
     return Path(fmu)
 
