@@ -159,3 +159,17 @@ def test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed(tyre_fmu,
     assert p.stability == "unstable"
     assert 0 < p.A1 < sw.points[0].A1
     assert math.isfinite(p.records["full_sliding"]) and p.records["full_sliding"] == 0.0
+
+
+def test_dask_cluster_gives_the_same_results_as_serial(hopf_fmu):
+    distributed = pytest.importorskip("distributed", reason="optional extra: pip install 'shimmy-cbc[cluster]'")
+    cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
+    reqs = [EvalRequest(-0.5, a, 0.0, 6.5) for a in (0.4, 0.5, 0.6)]
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True) as cluster:
+        d = EvaluationService(cfg, hopf_fmu, None, scheduler=cluster.scheduler_address)
+        on_cluster = d.evaluate(reqs)
+        d.close()
+    s = EvaluationService(cfg, hopf_fmu, None)
+    serial = s.evaluate(reqs)
+    s.close()
+    assert [r.A1 for r in on_cluster] == [r.A1 for r in serial]
