@@ -119,6 +119,7 @@ def certify(service: EvaluationService, parameter: float, A1: float, A0: float, 
     """Evaluate the accepted point and release the plant from both sides of it (one batch)."""
     rel = float(service.cfg.continuation.get("certificate_delta", 0.03))
     delta = max(rel * A1, float(service.cfg.continuation.get("certificate_delta_min", 1e-3)))
+    release_periods = float(service.cfg.continuation.get("certificate_periods", release_periods))
     reqs = [EvalRequest(parameter, a, A0, omega, anchor=anchor, release=release_periods, keep_series=k,
                         harmonics=harmonics)
             for a, k in ((A1, keep_series), (max(A1 - delta, 0.0), False), (A1 + delta, False))]

@@ -30,7 +30,7 @@ class PointRecord:
     stability: str                # "stable", "unstable" or "undetermined"
     stability_method: str
     growth_rate: float            # open-loop growth rate released from the point itself [1/s]
-    growth_below: float           # ... released from the held orbit at target A1 - delta
+    growth_below: float           # net growth released from the held orbit at target A1 - delta
     growth_above: float           # ... at target A1 + delta (signs: the orbit's stability)
     certificate_delta: float
     residual: float               # A1_target - A1 at the accepted point
@@ -71,6 +71,20 @@ def growth_rate(res: EvalResult | None, skip: int = 1) -> float:
     return float(np.polyfit(t, np.log(A), 1)[0])
 
 
+def net_growth_rate(res: EvalResult | None, skip: int = 1) -> float:
+    """Net open-loop growth over the whole release, ln(A_end / A_start) / duration [1/s].
+
+    Why for the certificate: it only asks on which side of the orbit the released motion ends up,
+    which a long release answers robustly even where cycle-to-cycle noise spoils a fitted rate.
+    """
+    if res is None or len(res.release_amplitudes) < skip + 3:
+        return math.nan
+    A, t = res.release_amplitudes, res.release_times
+    if A[skip] <= 0 or A[-1] <= 0:
+        return math.nan
+    return math.log(A[-1] / A[skip]) / (t[-1] - t[skip])
+
+
 def stability_from_certificate(g_below: float, g_above: float, min_rate: float = 0.0) -> str:
     """Released just below and just above the orbit: departing on both sides means unstable.
 
@@ -88,7 +102,7 @@ def make_point(branch: str, corrector: str, parameter: float, A1_target: float, 
                evaluations: int, sim_time: float, wall_time: float, stability: str | None = None,
                method: str = "", note: str = "", below: EvalResult | None = None,
                above: EvalResult | None = None, delta: float = math.nan, min_rate: float = 0.0) -> PointRecord:
-    g_below, g_above = growth_rate(below), growth_rate(above)
+    g_below, g_above = net_growth_rate(below), net_growth_rate(above)
     if stability is None:
         stability = stability_from_certificate(g_below, g_above, min_rate)
         method = (f"release test on both sides of the orbit (targets A1 -/+ {delta:.3g}): "
