@@ -201,7 +201,6 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
     win_lo, win_hi = parameter_window or (lo, hi)
     reason = "max_points reached"
     ds = 1.0
-    turns = 0
     after_fold = 0
     while len(new) < max_points:
         last = pts[-1]
@@ -239,7 +238,6 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
                            A1_step, last.A0, last.omega, anchor, (A1_min, A1_max), K)
             progress(f"turning point: solving for the amplitude at {service.cfg.parameter}={prob.parameter:.5g}")
             sol = corrector.solve(service, prob)
-            turns += 1
         if sol is None:
             reason = f"no root near {service.cfg.parameter}={p_pred:.5g}, A1_target={A_pred:.5g}"
             break
