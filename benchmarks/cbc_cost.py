@@ -1,6 +1,6 @@
 """Cost per accepted CBC point on the tyre FMU: plant evaluations, simulated and wall seconds.
 
-Usage: python benchmarks/cbc_cost.py [--points 4] [--workers 1 2]
+Usage: python benchmarks/cbc_cost.py [--points 4] [--workers 1 2] [--correctors seed secant release-bisection]
 Runs the branch start at V = 1.5 m/s and a short descent towards the Hopf point, once per worker
 count, each from an empty journal. Baseline (the seed): at least 7 evaluations per point.
 """
@@ -48,7 +48,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=4)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--correctors", nargs="+", default=["seed"])
+    ap.add_argument("--correctors", nargs="+", default=["seed", "secant", "release-bisection"],
+                    help="short names from cbc_master.correctors.CORRECTORS")
     args = ap.parse_args()
     import build_fmu
 
