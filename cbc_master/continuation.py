@@ -37,45 +37,64 @@ def _gate(openloop: dict) -> tuple[int, float, float, float]:
             float(openloop.get("tol_omega", 5e-3)), float(openloop.get("max_time", 60.0)))
 
 
+def _stable_point(p: float, res: EvalResult, dc: Cost) -> PointRecord:
+    return make_point("stable-openloop", "open-loop run", p, math.nan, res, dc.evaluations, dc.sim_time,
+                      dc.wall_time, stability="stable", method="open-loop run settled on it")
+
+
+def _snapshot(rig, old=None):
+    """FMU state of a live cycle (None without snapshot support); frees the one it replaces."""
+    if old is not None:
+        rig.fmu.free_state(old)
+    return rig.fmu.get_state() if rig.supports_snapshots else None
+
+
 def open_loop_sweep(service: EvaluationService, start: float, step: float, down_to: float, up_to: float,
                     alive: float, bisect: int = 3, progress: Progress = _quiet) -> SweepResult:
     """Stable orbits from a large kick at `start`, then running on while stepping the parameter
     down and up; where the amplitude falls below `alive`, or does not settle (the slow passage
     past a fold), the cycle has disappeared, and the bracket is narrowed by bisection from a
-    snapshot of the last live state (when supported)."""
+    snapshot of the last live state (when supported). Each direction starts from the orbit at
+    `start` (restored from its snapshot, or kicked again without snapshot support)."""
     cfg = service.cfg
     gate = _gate(cfg.openloop)
     rig = service.rig
+    kick = EvalRequest(start, 0.0, 0.0, 1.0, control=False, kick=True, start="continue", gate=gate)
+    c0 = service.cost.copy()
+    res = service.evaluate([kick])[0]
     points: list[PointRecord] = []
     lost = []
+    if not (res.settled and res.A1 > alive):
+        progress(f"open loop {cfg.parameter}={start:.4g}: no stable cycle from the kick (A1={res.A1:.3g})")
+        return SweepResult(points, lost)
+    points.append(_stable_point(start, res, service.cost - c0))
+    progress(f"open loop {cfg.parameter}={start:.4g}: A1={res.A1:.5g} peak={res.peak:.5g} omega={res.omega:.4g}")
+    at_start = _snapshot(rig)
     for direction, limit in ((-1, down_to), (+1, up_to)):
-        p = start
-        first = True
-        last_alive: tuple[float, object | None] | None = None
+        if direction > 0:
+            if at_start is not None:
+                rig.fmu.set_state(at_start)
+            else:
+                service.evaluate([kick])
+        p = start + direction * step
+        last_alive = (start, _snapshot(rig))
         while (p - limit) * direction <= 1e-12:
             c0 = service.cost.copy()
-            req = EvalRequest(p, 0.0, 0.0, 1.0, control=False, kick=first, start="continue", gate=gate)
-            if first and direction > 0:
-                first = False  # the up sweep starts from the stable orbit at `start`, already recorded
-                res = service.evaluate([req])[0]
-                last_alive = (p, rig.fmu.get_state() if rig.supports_snapshots else None)
-                p += direction * step
-                continue
-            first = False
-            res = service.evaluate([req])[0]
-            dc = service.cost - c0
+            res = service.evaluate([EvalRequest(p, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
             if not (res.settled and res.A1 > alive):  # a slow drift past a fold is not a cycle
                 progress(f"open loop {cfg.parameter}={p:.4g}: cycle gone (A1={res.A1:.3g}, settled={res.settled})")
-                if last_alive is not None:
-                    lost.append(_bisect(service, last_alive, p, alive, gate, bisect, points, progress))
+                lost.append(_bisect(service, last_alive, p, alive, gate, bisect, points, progress))
                 break
-            pt = make_point("stable-openloop", "open-loop run", p, math.nan, res, dc.evaluations, dc.sim_time,
-                            dc.wall_time, stability="stable", method="open-loop run settled on it")
-            points.append(pt)
+            points.append(_stable_point(p, res, service.cost - c0))
             progress(f"open loop {cfg.parameter}={p:.4g}: A1={res.A1:.5g} peak={res.peak:.5g} "
                      f"omega={res.omega:.4g} settled={res.settled}")
-            last_alive = (p, rig.fmu.get_state() if rig.supports_snapshots else None)
+            last_alive = (p, _snapshot(rig, last_alive[1]))
             p += direction * step
+        else:  # reached the limit with the cycle alive: the last snapshot is not needed
+            if last_alive[1] is not None:
+                rig.fmu.free_state(last_alive[1])
+    if at_start is not None:
+        rig.fmu.free_state(at_start)
     points.sort(key=lambda q: q.parameter)
     return SweepResult(points, lost)
 
@@ -91,14 +110,12 @@ def _bisect(service, last_alive, p_gone, alive, gate, n, points, progress) -> tu
         c0 = service.cost.copy()
         res = service.evaluate([EvalRequest(mid, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
         if res.settled and res.A1 > alive:
-            dc = service.cost - c0
-            points.append(make_point("stable-openloop", "open-loop run", mid, math.nan, res, dc.evaluations,
-                                     dc.sim_time, dc.wall_time, stability="stable",
-                                     method="open-loop run settled on it"))
-            p_ok, state = mid, rig.fmu.get_state()
+            points.append(_stable_point(mid, res, service.cost - c0))
+            p_ok, state = mid, _snapshot(rig, state)
         else:
             p_gone = mid
         progress(f"open loop bisection: cycle alive at {p_ok:.5g}, gone at {p_gone:.5g}")
+    rig.fmu.free_state(state)
     return (p_ok, p_gone)
 
 

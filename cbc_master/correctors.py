@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .evaluation import Anchor, EvalRequest
+from .records import growth_rate
 from .service import EvaluationService
 
 
@@ -196,8 +197,6 @@ class ReleaseTestCorrector(MeshCorrector):
         return replace(problem.request(x), release=self.release_periods)
 
     def residual(self, problem: Problem, x: float, result) -> float:
-        from .records import growth_rate
-
         return growth_rate(result, self.skip)
 
 

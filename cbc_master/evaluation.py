@@ -139,7 +139,7 @@ class Evaluator:
             rig.cold_start(a.parameter, self._on_orbit_values(a.A1, a.A0, a.omega))
             ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, a.A1, a.A0, a.omega, shape=[0.0] * (2 * a.harmonics))
             t0 = rig.fmu.time
-            _run(rig, ctl, a.duration, None, track_fixed_point=True, harmonics=a.harmonics)
+            _run(rig, ctl, a.duration, None, harmonics=a.harmonics)
             self.anchor_sim_time += rig.fmu.time - t0
             cached = (rig.fmu.get_state(), list(ctl.shape))
             self._anchors[a] = cached
@@ -161,16 +161,15 @@ class Evaluator:
         try:
             shape = self._start(req)
             t_start = rig.fmu.time
-            if req.harmonics and len(shape) != 2 * req.harmonics:
+            if len(shape) != 2 * req.harmonics:  # cold starts and anchors of another target start circular
                 shape = [0.0] * (2 * req.harmonics)
             ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, req.A1, req.A0, req.omega, enabled=req.control,
-                                shape=shape if req.harmonics else [])
+                                shape=shape)
             gate = rig.cfg.measure
             if req.gate is not None:
                 w, tol_a, tol_w, tmax = req.gate
                 gate = replace(gate, window=int(w), tol_amplitude=tol_a, tol_omega=tol_w, max_time=tmax)
-            tracker, verdict = _run(rig, ctl, gate.max_time, gate, track_fixed_point=True,
-                                    harmonics=req.harmonics)
+            tracker, verdict = _run(rig, ctl, gate.max_time, gate, harmonics=req.harmonics)
         except (FMUStepError, ValueError) as e:
             sim = rig.fmu.time - t_start + self.anchor_sim_time - sim0
             rig.close()
@@ -185,7 +184,7 @@ class Evaluator:
         if req.release > 0 and verdict is not None and verdict.settled:
             try:
                 rel = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, res.A1, res.A0, res.omega, enabled=False)
-                tr, _ = _run(rig, rel, req.release * 2 * math.pi / res.omega, None, track_fixed_point=False)
+                tr, _ = _run(rig, rel, req.release * 2 * math.pi / res.omega, None)
                 res.release_amplitudes = [p.A1 for p in tr.periods]
                 res.release_times = [p.t0 for p in tr.periods]
             except FMUStepError as e:
@@ -195,11 +194,11 @@ class Evaluator:
         return res
 
 
-def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, track_fixed_point: bool, harmonics: int = 0):
+def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0):
     """Closed (or open) loop for at most `duration`; stops early when the gate says settled.
 
-    After each whole period the target follows the measurement (fixed points): A0, omega and,
-    for a shape-matched target, the harmonics of the orbit's polar radius.
+    After each whole period an enabled controller's target follows the measurement (fixed points):
+    A0, omega and, for a shape-matched target, the harmonics of the orbit's polar radius.
     """
     tracker = PeriodTracker(harmonics)
     dt = rig.cfg.dt
@@ -216,7 +215,7 @@ def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, track_fixed_point:
             row += rig.record()
         st = tracker.add(row)
         if st is not None:
-            if track_fixed_point and ctl.enabled:
+            if ctl.enabled:
                 ctl.A0 = st.A0
                 ctl.omega = st.omega
                 if harmonics:

@@ -33,9 +33,7 @@ class Journal:
                 except json.JSONDecodeError:
                     break  # a line cut by a kill: everything after it is untrusted
                 good += len(line.encode("utf-8"))
-                self.entries.append(e)
-                if e.get("kind") == "eval":
-                    self.evals[e["key"]] = e["result"]
+                self._index(e)
         with open(self.path, "r+b") as f:  # drop a partial last line so appends stay parseable
             f.truncate(good)
 
@@ -43,6 +41,9 @@ class Journal:
         self._fh.write(json.dumps(entry, allow_nan=True) + "\n")
         self._fh.flush()
         os.fsync(self._fh.fileno())
+        self._index(entry)
+
+    def _index(self, entry: dict) -> None:
         self.entries.append(entry)
         if entry.get("kind") == "eval":
             self.evals[entry["key"]] = entry["result"]

@@ -172,9 +172,7 @@ class Rig:
 
     def cold_start(self, parameter: float, extra: dict[str, float] | None = None) -> None:
         """Fresh instance with the rig's start values (plus extra ones) at the given parameter."""
-        lo, hi = self.cfg.parameter_range
-        if not lo <= parameter <= hi:
-            raise ValueError(f"parameter {self.cfg.parameter}={parameter!r} outside the rig range [{lo}, {hi}]")
+        self._check_range(parameter)
         self.close()
         values = dict(self.cfg.start)
         values.update(extra or {})
@@ -182,10 +180,13 @@ class Rig:
         self.fmu.instantiate(values)
         self.active = True
 
-    def set_parameter(self, value: float) -> None:
+    def _check_range(self, value: float) -> None:
         lo, hi = self.cfg.parameter_range
         if not lo <= value <= hi:
             raise ValueError(f"parameter {self.cfg.parameter}={value!r} outside the rig range [{lo}, {hi}]")
+
+    def set_parameter(self, value: float) -> None:
+        self._check_range(value)
         self.fmu.set({self.cfg.parameter: value})
 
     def measure(self) -> tuple[float, float]:

@@ -90,21 +90,18 @@ class EvaluationService:
         for i, r in enumerate(requests):
             hit = self.journal.evals.get(r.key()) if self.journal and r.start != "continue" else None
             if hit is not None:
-                out[i] = EvalResult.from_dict(hit)
-                self.cost.evaluations += 1
-                self.cost.sim_time += out[i].sim_time
+                out[i] = self._count(EvalResult.from_dict(hit))
                 self.cost.replayed += 1
             else:
                 todo.append(i)
         w0 = time.perf_counter()
-        local = [i for i in todo if requests[i].start == "continue"]
-        for i in local:  # state-dependent runs stay on the local instance, in order
+        serial = self._pool is None and self._client is None
+        # state-dependent runs (and everything, when serial) stay on the local instance, in order
+        local = todo if serial else [i for i in todo if requests[i].start == "continue"]
+        for i in local:
             self._finish(requests[i], self._local.evaluate(requests[i]).to_dict(), out, i)
-        todo = [i for i in todo if requests[i].start != "continue"]
-        if self._pool is None and self._client is None:
-            for i in todo:
-                self._finish(requests[i], self._local.evaluate(requests[i]).to_dict(), out, i)
-        elif self._pool is not None:
+        todo = [] if serial else [i for i in todo if requests[i].start != "continue"]
+        if todo and self._pool is not None:
             futs = {self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i]): i
                     for i in todo}
             while futs:
@@ -112,7 +109,7 @@ class EvaluationService:
                 for f in done:
                     i = futs.pop(f)
                     self._finish(requests[i], f.result(), out, i)
-        else:
+        elif todo:
             futs = {self._client.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i],
                                         pure=False): i for i in todo}
             from dask.distributed import as_completed
@@ -123,13 +120,15 @@ class EvaluationService:
         self.cost.wall_time += time.perf_counter() - w0
         return out  # type: ignore[return-value]
 
+    def _count(self, r: EvalResult) -> EvalResult:
+        self.cost.evaluations += 1
+        self.cost.sim_time += r.sim_time
+        return r
+
     def _finish(self, req: EvalRequest, res: dict, out: list, i: int) -> None:
         if self.journal and req.start != "continue":
             self.journal.append({"kind": "eval", "key": req.key(), "request": asdict(req), "result": res})
-        r = EvalResult.from_dict(res)
-        self.cost.evaluations += 1
-        self.cost.sim_time += r.sim_time
-        out[i] = r
+        r = out[i] = self._count(EvalResult.from_dict(res))
         if self.on_result:
             self.on_result(req, r)
 
