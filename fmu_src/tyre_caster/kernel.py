@@ -328,51 +328,54 @@ def _split_res(W, m, p, s_o, eR, e2):
 
 
 @njit(cache=True)
-def _split_point(W, m, p, s_o, kappa, mem, cnt):
-    """Point (e_R, e_2) on the split zero curve nearest the previous boundaries (model.md 9.3).
+def _split_point(W, m, p, s_o, kappa, e_max, mem, cnt):
+    """Admissible point (e_R, e_2) of the split zero curve nearest the previous boundaries (model.md 9.3).
 
-    Returns (e_R, e_2); e_2 == e_R means a single region of the outer sign; (-1, -1) if none.
+    Distances from the rear edge: e_R = x_R + a, e_2 = x_R2 + a. Admissible means e_2 < e_R < e_max,
+    where e_max = x_L + a (a sticking region must remain). The previous split point is projected onto
+    the curve (Gauss-Newton) and finished exactly on it below e_max; if that point is not admissible,
+    or there is no previous split point of this outer sign (restart after full sliding, a single-region
+    step or a sign change), the curve's diagonal point is taken: the single region of the outer sign.
+    Returns (e_R, e_2); e_2 == e_R means the single region; (-1, -1) if neither is admissible.
     """
     a = p[P_A]
-    e_o = _first_root(1, W, m, p, s_o, _b_edge(p, s_o), 0.0, kappa, 2 * a, mem[M_ER], cnt)
+    if mem[M_HAVE] > 0 and mem[M_SO] == s_o and mem[M_E2] <= mem[M_ER] < e_max:
+        zx, zy = mem[M_ER], mem[M_E2]
+        x, yv = zx, zy
+        ok = True
+        for _ in range(12):
+            g0 = _split_res(W, m, p, s_o, x, yv)
+            dlt = max(1e-10, 1e-6 * x)
+            gx = (_split_res(W, m, p, s_o, x + dlt, yv) - g0) / dlt
+            gy = (_split_res(W, m, p, s_o, x, yv - dlt) - g0) / (-dlt)
+            cnt[0] += 3
+            nrm = gx * gx + gy * gy
+            if not nrm > 0.0:
+                break
+            lam = (g0 + gx * (zx - x) + gy * (zy - yv)) / nrm
+            nx = zx - lam * gx
+            ny = zy - lam * gy
+            if ny < 0.0:
+                ny = 0.0
+            if nx <= ny or nx >= e_max:
+                ok = False
+                break
+            done = abs(nx - x) + abs(ny - yv) < 1e-13
+            x, yv = nx, ny
+            if done:
+                break
+        if ok:
+            # finish exactly on the curve: first root in e_R above the chosen e_2, below e_max
+            alpha, beta = _split_coeffs(p, s_o, -a + yv)
+            B_i = _b_edge(p, s_o) - beta
+            f0 = _rear_res(W, m, p, -a + yv, -s_o, B_i)
+            u = _first_root(1, W, m, p, -s_o, B_i, yv, f0, e_max - yv, x - yv, cnt)
+            if u > 0:
+                return yv + u, yv
+    e_o = _first_root(1, W, m, p, s_o, _b_edge(p, s_o), 0.0, kappa, e_max, mem[M_ER], cnt)
     if e_o < 0:
         return -1.0, -1.0
-    if mem[M_HAVE] > 0 and mem[M_SO] == s_o:
-        zx, zy = mem[M_ER], mem[M_E2]
-    elif mem[M_HAVE] > 0:
-        zx, zy = mem[M_ER], 0.0
-    else:
-        return e_o, e_o
-    # Gauss-Newton projection of the previous point onto the curve g(eR, e2) = 0
-    x, yv = zx, min(zy, zx)
-    for _ in range(12):
-        g0 = _split_res(W, m, p, s_o, x, yv)
-        dlt = max(1e-10, 1e-6 * x)
-        gx = (_split_res(W, m, p, s_o, x + dlt, yv) - g0) / dlt
-        gy = (_split_res(W, m, p, s_o, x, yv - dlt) - g0) / (-dlt)
-        cnt[0] += 3
-        nrm = gx * gx + gy * gy
-        if not nrm > 0.0:
-            break
-        lam = (g0 + gx * (zx - x) + gy * (zy - yv)) / nrm
-        nx = zx - lam * gx
-        ny = zy - lam * gy
-        if ny < 0.0:
-            ny = 0.0
-        if nx <= ny or nx > 2 * a:
-            return e_o, e_o
-        done = abs(nx - x) + abs(ny - yv) < 1e-13
-        x, yv = nx, ny
-        if done:
-            break
-    # finish exactly on the curve: 1-D root in e_R at the chosen e_2
-    alpha, beta = _split_coeffs(p, s_o, -a + yv)
-    B_i = _b_edge(p, s_o) - beta
-    f0 = _rear_res(W, m, p, -a + yv, -s_o, B_i)
-    u = _first_root(1, W, m, p, -s_o, B_i, yv, f0, 2 * a - yv, x - yv, cnt)
-    if u < 0:
-        return e_o, e_o
-    return yv + u, yv
+    return e_o, e_o
 
 
 @njit(cache=True)
@@ -426,26 +429,28 @@ def contact(y, H, n, t_start, p, W, mem, update_mem, out):
     if s_o == 0.0:
         s_o = _sgn(pr_e)
     s_i = _sgn(pr_e)
+    # --- front edge first: its region does not depend on the rear (model.md 9.5 step 2) --------
+    q_a, qp_a, qpp_a = _herm(W[0, 0], W[1, 0], W[2, 0], W[0, 1], W[1, 1], W[2, 1], a)
+    s_L = _sgn(k * sig * sig * qpp_a - k * q_a)
+    dL = 0.0
     full = False
+    if s_L != 0.0:
+        dL = _first_root(0, W, m, p, s_L, 0.0, 0.0, s_L, 2 * a, mem[M_DL], cnt)
+        full = dL < 0
+    # --- rear edge: only admissible boundaries, x_R < x_L (model.md 9.3, 9.5 step 3) ------------
+    e_max = 2 * a - max(dL, 0.0)
     eR = 0.0
     e2 = -1.0
-    if s_o != 0.0:
+    if not full and s_o != 0.0:
         if p[P_SPLIT] > 0 and s_i != 0.0 and s_i != s_o:
-            eR, e2 = _split_point(W, m, p, s_o, kappa, mem, cnt)
+            eR, e2 = _split_point(W, m, p, s_o, kappa, e_max, mem, cnt)
             if eR < 0:
                 full = True
             elif e2 >= eR:
                 e2 = -1.0
         else:
-            eR = _first_root(1, W, m, p, s_o, _b_edge(p, s_o), 0.0, kappa, 2 * a, mem[M_ER], cnt)
+            eR = _first_root(1, W, m, p, s_o, _b_edge(p, s_o), 0.0, kappa, e_max, mem[M_ER], cnt)
             full = eR < 0
-    # --- front edge ---------------------------------------------------------------------------
-    q_a, qp_a, qpp_a = _herm(W[0, 0], W[1, 0], W[2, 0], W[0, 1], W[1, 1], W[2, 1], a)
-    s_L = _sgn(k * sig * sig * qpp_a - k * q_a)
-    dL = 0.0
-    if not full and s_L != 0.0:
-        dL = _first_root(0, W, m, p, s_L, 0.0, 0.0, s_L, 2 * a - eR, mem[M_DL], cnt)
-        full = dL < 0
     # --- assemble ----------------------------------------------------------------------------
     if full:
         s = -_sgn(V * math.sin(psi) + l * om)
