@@ -3,15 +3,27 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
+from pathlib import Path
 
 from .fmu import PlantFMU
 from .rig import RigConfig, RigError, check_rig
+from .rig_file import CORRECTOR_HELP
+from .run import TraceFailed
 
 
 def _fmu_path(args, cfg: RigConfig) -> str:
     path = args.fmu or cfg.fmu
     if not path:
         raise RigError(["no FMU given: pass --fmu or set [fmu] path in the rig file"])
+    p = Path(path)
+    if not p.is_file():
+        raise RigError([f"FMU {p}: " + ("is a folder, expected an .fmu file" if p.is_dir() else "not found")])
+    if not zipfile.is_zipfile(p):
+        raise RigError([f"FMU {p}: not a zip archive (an FMU is one)"])
+    with zipfile.ZipFile(p) as z:
+        if "modelDescription.xml" not in z.namelist():
+            raise RigError([f"FMU {p}: has no modelDescription.xml"])
     return path
 
 
@@ -57,8 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--resume", action="store_true", help="continue a killed run from its journal")
     t.add_argument("--workers", type=int, default=1, help="worker processes for mesh evaluations")
     t.add_argument("--scheduler", help="Dask distributed scheduler address (instead of local workers)")
-    t.add_argument("--corrector", help="seed, harmonic, release or release-harmonic "
-                                       "(default: [continuation] corrector of the rig file, else seed)")
+    t.add_argument("--corrector", choices=list(CORRECTOR_HELP), metavar="NAME",
+                   help="overrides the rig file's [continuation] corrector (default there: secant). "
+                        + "; ".join(f"{k}: {v}" for k, v in CORRECTOR_HELP.items()))
     r = sub.add_parser("reproduce", help="the whole study of the rig's [study] section (the paper's results)")
     r.add_argument("--rig", default="fmu_src/tyre_caster.rig.toml", help="rig file with a [study] section")
     r.add_argument("--out", default="results", help="output folder (default: results)")
@@ -74,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     except RigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except TraceFailed as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -32,11 +32,6 @@ class SweepResult:
     lost_between: list[tuple[float, float]] = field(default_factory=list)  # (alive, gone) parameter pairs
 
 
-def _gate(openloop: dict) -> tuple[int, float, float, float]:
-    return (int(openloop.get("window", 8)), float(openloop.get("tol_amplitude", 2e-3)),
-            float(openloop.get("tol_omega", 5e-3)), float(openloop.get("max_time", 60.0)))
-
-
 def _stable_point(p: float, res: EvalResult, dc: Cost) -> PointRecord:
     return make_point("stable-openloop", "open-loop run", p, math.nan, res, dc.evaluations, dc.sim_time,
                       dc.wall_time, stability="stable", method="open-loop run settled on it")
@@ -57,7 +52,7 @@ def open_loop_sweep(service: EvaluationService, start: float, step: float, down_
     snapshot of the last live state (when supported). Each direction starts from the orbit at
     `start` (restored from its snapshot, or kicked again without snapshot support)."""
     cfg = service.cfg
-    gate = _gate(cfg.openloop)
+    gate = cfg.openloop.gate
     rig = service.rig
     kick = EvalRequest(start, 0.0, 0.0, 1.0, control=False, kick=True, start="continue", gate=gate)
     c0 = service.cost.copy()
@@ -134,14 +129,14 @@ def certify(service: EvaluationService, parameter: float, A1: float, A0: float, 
             anchor: Anchor | None, release_periods: float, keep_series: bool = False,
             harmonics: int = 0) -> Certificate:
     """Evaluate the accepted point and release the plant from both sides of it (one batch)."""
-    rel = float(service.cfg.continuation.get("certificate_delta", 0.03))
-    delta = max(rel * A1, float(service.cfg.continuation.get("certificate_delta_min", 1e-3)))
-    release_periods = float(service.cfg.continuation.get("certificate_periods", release_periods))
+    c = service.cfg.continuation
+    delta = max(c.certificate_delta * A1, c.certificate_delta_min)
+    release_periods = c.certificate_periods
     reqs = [EvalRequest(parameter, a, A0, omega, anchor=anchor, release=release_periods, keep_series=k,
                         harmonics=harmonics)
             for a, k in ((A1, keep_series), (max(A1 - delta, 0.0), False), (A1 + delta, False))]
     main, below, above = service.evaluate(reqs)
-    return Certificate(main, below, above, delta, float(service.cfg.continuation.get("certificate_min_rate", 0.0)))
+    return Certificate(main, below, above, delta, c.certificate_min_rate)
 
 
 def _point(cert: Certificate, corrector: str, parameter: float, A1t: float, dc: Cost, note: str) -> PointRecord:

@@ -45,14 +45,15 @@ class EvalRequest:
     omega: float
     control: bool = True
     anchor: Anchor | None = None
-    kick: bool = False            # cold start with the rig's [kick] values (large initial excitation)
+    kick: bool = False            # the rig's [kick]: start values, torque pulse or drive (large excitation)
     release: float = 0.0          # after settling, run this many periods open loop (stability probe)
     keep_series: bool = False
     start: str = "auto"           # "auto": kick / anchor / cold start as above; "continue": run on from
                                   # the instance's current state (sweeps; never journaled as replayable)
     gate: tuple[int, float, float, float] | None = None  # (window, tol_amplitude, tol_omega, max_time)
     harmonics: int = 0            # K > 0: shape-matched target with K harmonics (control.py)
-    start_values: tuple[tuple[str, float], ...] = ()  # extra start values of a cold start (kick runs)
+    start_values: tuple[tuple[str, float], ...] = ()  # a cold start with these start values (with kick:
+                                                      # on top of the [kick] ones)
 
     def key(self) -> str:
         return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()
@@ -83,6 +84,7 @@ class EvalResult:
     series: dict[str, list[float]] | None = None
     R_mean: float = math.nan      # mean polar radius of the orbit (the harmonic target's zero problem)
     shape: list[float] = field(default_factory=list)
+    restarts: int = 0             # new FMU instances this evaluation needed for a fixed parameter
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -105,25 +107,62 @@ class Evaluator:
         self._anchors: OrderedDict[Anchor, object] = OrderedDict()
         self.cache_size = cache_size
         self.anchor_sim_time = 0.0
+        self.restarts = 0                       # new instances made to change a fixed parameter
+        self.last_orbit = (0.0, 0.0, 1.0)       # (A1, A0, omega) of the last settled orbit
 
     # ---- starts ---------------------------------------------------------------------------------
     def _on_orbit_values(self, A1: float, A0: float, omega: float) -> dict[str, float]:
         m = self.rig.cfg.on_orbit_start
         vals = {}
-        if "angle" in m:
-            vals[m["angle"]] = A0
-        if "rate" in m:
-            vals[m["rate"]] = omega * A1
+        if m.angle is not None:
+            vals[m.angle] = A0
+        if m.rate is not None:
+            vals[m.rate] = omega * A1
         return vals
+
+    def _kick(self, parameter: float, extra: dict[str, float] | None = None) -> None:
+        """Cold start with the [kick] start values, then the pulse or drive through the input, if any."""
+        rig = self.rig
+        kick = rig.cfg.kick
+        rig.cold_start(parameter, {**kick.start, **(extra or {})})
+        if kick.pulse is not None:
+            n = max(1, round(kick.pulse.duration / rig.cfg.dt))
+            for _ in range(n):
+                rig.step(kick.pulse.torque)
+        elif kick.drive is not None:
+            d = kick.drive
+            _run(rig, PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, d.amplitude, 0.0, d.omega), d.duration, None)
+
+    def _restart_near(self, parameter: float, A1: float, A0: float, omega: float) -> None:
+        """A new instance at ``parameter`` near the orbit (A1, A0, omega): on-orbit start values where
+        the rig names them, else the kick. The only way to change a fixed parameter."""
+        m = self.rig.cfg.on_orbit_start
+        if (m.angle or m.rate) and A1 > 0:
+            self.rig.cold_start(parameter, self._on_orbit_values(A1, A0, omega))
+        else:
+            self._kick(parameter)
+        self.restarts += 1
+
+    def _move_to(self, parameter: float) -> None:
+        """Run on at another parameter value: set it if tunable, else restart near the last orbit."""
+        rig = self.rig
+        if rig.tunable:
+            rig.set_parameter(parameter)
+        elif parameter != rig.value:
+            rig._check_range(parameter)
+            self._restart_near(parameter, *self.last_orbit)
 
     def _start(self, req: EvalRequest) -> list[float]:
         """Put the rig in the request's start state; returns the target shape to start from."""
         rig = self.rig
         if req.kick:
-            rig.cold_start(req.parameter, {**rig.cfg.kick, **dict(req.start_values)})
+            self._kick(req.parameter, dict(req.start_values))
+            return []
+        if req.start_values:
+            rig.cold_start(req.parameter, dict(req.start_values))
             return []
         if req.start == "continue" and rig.active:
-            rig.set_parameter(req.parameter)
+            self._move_to(req.parameter)
             return []
         if req.anchor is None:
             rig.cold_start(req.parameter, self._on_orbit_values(req.A1, req.A0, req.omega))
@@ -131,12 +170,17 @@ class Evaluator:
         if not rig.supports_snapshots:
             if not rig.active:  # running on from the last state
                 rig.cold_start(req.parameter, self._on_orbit_values(req.A1, req.A0, req.omega))
-            rig.set_parameter(req.parameter)
+            self._move_to(req.parameter)
             return []
         a = req.anchor
+        if not rig.tunable:  # a fixed parameter: the anchor run itself is at the request's value
+            a = replace(a, parameter=req.parameter)
         cached = self._anchors.get(a)
         if cached is None:
-            rig.cold_start(a.parameter, self._on_orbit_values(a.A1, a.A0, a.omega))
+            if rig.tunable:
+                rig.cold_start(a.parameter, self._on_orbit_values(a.A1, a.A0, a.omega))
+            else:
+                self._restart_near(a.parameter, a.A1, a.A0, a.omega)
             ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, a.A1, a.A0, a.omega, shape=[0.0] * (2 * a.harmonics))
             t0 = rig.fmu.time
             _run(rig, ctl, a.duration, None, harmonics=a.harmonics)
@@ -149,7 +193,8 @@ class Evaluator:
         else:
             self._anchors.move_to_end(a)
         rig.fmu.set_state(cached[0])
-        rig.set_parameter(req.parameter)
+        if rig.tunable:
+            rig.set_parameter(req.parameter)
         return list(cached[1]) if a.harmonics == req.harmonics else []
 
     # ---- evaluation -----------------------------------------------------------------------------
@@ -157,6 +202,7 @@ class Evaluator:
         rig = self.rig
         w0 = time.perf_counter()
         sim0 = self.anchor_sim_time
+        r0 = self.restarts
         t_start = 0.0
         try:
             shape = self._start(req)
@@ -168,14 +214,18 @@ class Evaluator:
             gate = rig.cfg.measure
             if req.gate is not None:
                 w, tol_a, tol_w, tmax = req.gate
-                gate = replace(gate, window=int(w), tol_amplitude=tol_a, tol_omega=tol_w, max_time=tmax)
+                gate = gate.model_copy(update=dict(window=int(w), tol_amplitude=tol_a, tol_omega=tol_w, max_time=tmax))
             tracker, verdict = _run(rig, ctl, gate.max_time, gate, harmonics=req.harmonics)
         except (FMUStepError, ValueError) as e:
             sim = rig.fmu.time - t_start + self.anchor_sim_time - sim0
             rig.close()
             self._anchors.clear()
-            return EvalResult.failed(str(e), sim, time.perf_counter() - w0)
+            res = EvalResult.failed(str(e), sim, time.perf_counter() - w0)
+            res.restarts = self.restarts - r0
+            return res
         res = _result(rig, tracker, verdict)
+        if res.settled and res.A1 > 0:
+            self.last_orbit = (res.A1, res.A0, res.omega)
         res.shape = list(ctl.shape)
         if req.keep_series and verdict is not None:
             S = tracker.series(verdict.window[0].t0)
@@ -191,6 +241,7 @@ class Evaluator:
                 res.error = f"release probe: {e}"
         res.sim_time = rig.fmu.time - t_start + self.anchor_sim_time - sim0
         res.wall_time = time.perf_counter() - w0
+        res.restarts = self.restarts - r0
         return res
 
 

@@ -146,10 +146,13 @@ class PlantFMU:
         self._slave.instantiate(callbacks=_callbacks(), loggingOn=True)
         _LIVE.add(self)
         _LIBRARIES.setdefault(str(self._slave.dll._name), self._slave.dll)
-        self._call("setupExperiment", self._slave.setupExperiment, None, start_time)
-        self._call("enterInitializationMode", self._slave.enterInitializationMode)
+        # start values go in before fmi2EnterInitializationMode: the one window in which FMI 2.0 lets an
+        # importer set every kind of start value (parameters, inputs, outputs/locals with initial
+        # exact or approx; "approx" ones may not be set in initialisation mode)
         if parameters:
             self.set(parameters)
+        self._call("setupExperiment", self._slave.setupExperiment, None, start_time)
+        self._call("enterInitializationMode", self._slave.enterInitializationMode)
         self._call("exitInitializationMode", self._slave.exitInitializationMode)
         self.time = start_time
         if any("[3]" in m or "[4]" in m for m in self.log):

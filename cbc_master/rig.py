@@ -7,100 +7,96 @@ FMU's model description and reports all mismatches at once.
 """
 from __future__ import annotations
 
+import difflib
+import hashlib
 import math
-import tomllib
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from .fmu import PlantFMU
+from .rig_file import MeasureSettings, RigError, RigFile, load_rig_file, parse_rig
+
+__all__ = ["MeasureSettings", "Rig", "RigConfig", "RigError", "check_rig", "settable_before_initialisation"]
 
 
-class RigError(ValueError):
-    """The rig file does not fit the FMU (or is malformed); lists every problem found."""
-
-    def __init__(self, problems: list[str]):
-        super().__init__("rig file problems:\n  - " + "\n  - ".join(problems))
-        self.problems = problems
-
-
-@dataclass
-class MeasureSettings:
-    """Steady-state gate and time-outs (see measure.py)."""
-
-    window: int = 4              # periods per averaging window
-    tol_amplitude: float = 2e-4  # settled when window means of A1, A0 change less than this
-    tol_relative: float = 0.0    # ... plus this fraction of A1 (orbits that never settle exactly)
-    tol_omega: float = 1e-3      # ... and omega changes less than this (relative)
-    max_time: float = 40.0       # simulated seconds before an evaluation is declared unsettled
-    skip: int = 2                # first periods ignored (transient)
+def settable_before_initialisation(var) -> bool:
+    """FMI 2.0 (section 4.2.4, the state table): before fmi2EnterInitializationMode an importer may set
+    inputs and every variable with variability != constant whose initial is exact or approx."""
+    if var.causality == "input":
+        return True
+    return var.variability != "constant" and effective_initial(var) in ("exact", "approx")
 
 
-@dataclass
+def effective_initial(var) -> str | None:
+    """``initial`` as declared, else the standard's default for the causality/variability pair."""
+    if var.initial:
+        return var.initial
+    if var.causality in ("parameter", "structuralParameter"):
+        return "exact"
+    if var.causality in ("calculatedParameter",):
+        return "calculated"
+    if var.causality in ("input", "independent"):
+        return None
+    return "exact" if var.variability == "constant" else "calculated"
+
+
+START_RULE = ("FMI 2.0 lets an importer set before initialisation only inputs and variables with "
+              "variability != constant and initial = exact or approx")
+
+
 class RigConfig:
-    """Everything the master needs to know about a plant, by name."""
+    """A validated rig file (:class:`~cbc_master.rig_file.RigFile`) with the names the master uses.
 
-    input: str
-    angle: str
-    rate: str
-    parameter: str
-    dt: float
-    kp: float
-    kd: float
-    record: list[str] = field(default_factory=list)
-    plant_torque: dict[str, float] = field(default_factory=dict)
-    start: dict[str, float] = field(default_factory=dict)
-    kick: dict[str, float] = field(default_factory=dict)
-    on_orbit_start: dict[str, str] = field(default_factory=dict)
-    parameter_range: tuple[float, float] = (-math.inf, math.inf)
-    measure: MeasureSettings = field(default_factory=MeasureSettings)
-    continuation: dict = field(default_factory=dict)
-    openloop: dict = field(default_factory=dict)
-    study: dict = field(default_factory=dict)
-    fmu: str | None = None
-    source: str = "<dict>"
+    Why a wrapper: the sections stay typed objects (``cfg.continuation.A1_step``), and the few
+    values every module needs (the signal names, the step, the gains) read as plain attributes.
+    """
+
+    def __init__(self, file: RigFile, source: str = "<dict>", base: Path | None = None):
+        self.file = file
+        self.source = source
+        path = file.fmu.path
+        if path and base is not None and not Path(path).is_absolute():
+            path = str((base / path).resolve())
+        self.fmu: str | None = path
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "RigConfig":
         path = Path(path)
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-        cfg = cls.from_dict(doc, source=str(path))
-        if cfg.fmu and not Path(cfg.fmu).is_absolute():
-            cfg.fmu = str((path.parent / cfg.fmu).resolve())
-        return cfg
+        return cls(load_rig_file(path), source=str(path), base=path.parent)
 
     @classmethod
     def from_dict(cls, doc: dict, source: str = "<dict>") -> "RigConfig":
-        problems = []
-        sig = doc.get("signals", {})
-        ctl = doc.get("control", {})
-        for key in ("input", "angle", "rate", "parameter"):
-            if not isinstance(sig.get(key), str):
-                problems.append(f"[signals] {key}: missing (name of an FMU variable)")
-        dt = doc.get("step", {}).get("dt")
-        if not (isinstance(dt, (int, float)) and dt > 0):
-            problems.append(f"[step] dt={dt!r}: must be a positive number of seconds")
-        for key in ("kp", "kd"):
-            if not isinstance(ctl.get(key), (int, float)):
-                problems.append(f"[control] {key}: missing (number)")
-        rng = doc.get("parameter", {}).get("range", [-math.inf, math.inf])
-        if not (isinstance(rng, list) and len(rng) == 2 and rng[0] < rng[1]):
-            problems.append(f"[parameter] range={rng!r}: must be [min, max] with min < max")
-        try:
-            measure = MeasureSettings(**doc.get("measure", {}))
-        except TypeError as e:
-            problems.append(f"[measure]: {e}")
-            measure = MeasureSettings()
-        if problems:
-            raise RigError(problems)
-        return cls(input=sig["input"], angle=sig["angle"], rate=sig["rate"], parameter=sig["parameter"],
-                   dt=float(dt), kp=float(ctl["kp"]), kd=float(ctl["kd"]), record=list(sig.get("record", [])),
-                   plant_torque=dict(sig.get("plant_torque", {})), start=dict(doc.get("start", {})),
-                   kick=dict(doc.get("kick", {})), on_orbit_start=dict(doc.get("on_orbit_start", {})),
-                   parameter_range=(float(rng[0]), float(rng[1])), measure=measure,
-                   continuation=dict(doc.get("continuation", {})), openloop=dict(doc.get("openloop", {})),
-                   study=dict(doc.get("study", {})),
-                   fmu=doc.get("fmu", {}).get("path"), source=source)
+        return cls(parse_rig(doc, source), source=source)
+
+    def with_quick(self) -> "RigConfig":
+        out = RigConfig(self.file.with_quick(), self.source)
+        out.fmu = self.fmu
+        return out
+
+    def fingerprint(self) -> str:
+        """Hash of the settings by content (not by the file's path or spelling)."""
+        return hashlib.sha1(self.file.model_dump_json().encode()).hexdigest()
+
+    def __repr__(self) -> str:
+        return f"RigConfig({self.source!r}, {self.fingerprint()[:12]})"
+
+    # the names every module uses
+    input = property(lambda self: self.file.signals.input)
+    angle = property(lambda self: self.file.signals.angle)
+    rate = property(lambda self: self.file.signals.rate)
+    parameter = property(lambda self: self.file.signals.parameter)
+    record = property(lambda self: list(self.file.signals.record))
+    plant_torque = property(lambda self: dict(self.file.signals.plant_torque))
+    dt = property(lambda self: self.file.step.dt)
+    kp = property(lambda self: self.file.control.kp)
+    kd = property(lambda self: self.file.control.kd)
+    parameter_range = property(lambda self: self.file.parameter.range)
+    start = property(lambda self: dict(self.file.start))
+    kick = property(lambda self: self.file.kick)
+    on_orbit_start = property(lambda self: self.file.on_orbit_start)
+    measure = property(lambda self: self.file.measure)
+    openloop = property(lambda self: self.file.openloop)
+    continuation = property(lambda self: self.file.continuation)
+    study = property(lambda self: self.file.study)
 
 
 def check_rig(cfg: RigConfig, fmu: PlantFMU) -> list[str]:
@@ -108,33 +104,72 @@ def check_rig(cfg: RigConfig, fmu: PlantFMU) -> list[str]:
     v = fmu.variables
     problems = []
 
-    def need(name: str, role: str, causalities: set[str]) -> None:
+    def need(name: str, role: str, causalities: set[str]) -> bool:
         if name not in v:
-            problems.append(f"{role} '{name}': unknown variable in {fmu.path.name}")
-        elif v[name].causality not in causalities:
+            hint = difflib.get_close_matches(name, list(v), n=1)
+            problems.append(f"{role} '{name}': unknown variable in {fmu.path.name}"
+                            + (f" (did you mean '{hint[0]}'?)" if hint else ""))
+            return False
+        if v[name].causality not in causalities:
             problems.append(f"{role} '{name}': causality is '{v[name].causality}', expected "
                             f"{' or '.join(sorted(causalities))}")
+            return False
+        return True
 
-    need(cfg.input, "input", {"input"})
-    if cfg.input in v and v[cfg.input].type != "Real":
+    def settable(name: str, role: str, value: float | None = None) -> None:
+        if name not in v:
+            need(name, role, set())
+            return
+        var = v[name]
+        if not settable_before_initialisation(var):
+            problems.append(f"{role} '{name}': causality '{var.causality}', variability '{var.variability}', "
+                            f"initial '{effective_initial(var)}': {START_RULE}")
+        elif var.type not in ("Real", "Integer", "Enumeration", "Boolean"):
+            problems.append(f"{role} '{name}': type {var.type} cannot take a number")
+        elif value is not None:
+            in_range(name, role, value)
+
+    def in_range(name: str, role: str, value: float) -> None:
+        var = v[name]
+        lo = float(var.min) if var.min is not None else -math.inf
+        hi = float(var.max) if var.max is not None else math.inf
+        if not lo <= value <= hi:
+            problems.append(f"{role} '{name}'={value!r}: outside the FMU's declared range [{lo}, {hi}]")
+
+    if need(cfg.input, "input", {"input"}) and v[cfg.input].type != "Real":
         problems.append(f"input '{cfg.input}': type {v[cfg.input].type}, expected Real")
-    need(cfg.angle, "angle", {"output"})
-    need(cfg.rate, "rate", {"output"})
+    for name, role in ((cfg.angle, "angle"), (cfg.rate, "rate")):
+        if need(name, role, {"output"}) and v[name].type != "Real":
+            problems.append(f"{role} '{name}': type {v[name].type}, expected Real")
     for name in cfg.record:
         need(name, "record", {"output", "local"})
     for name in cfg.plant_torque:
-        need(name, "plant_torque", {"output"})
-    need(cfg.parameter, "parameter", {"parameter"})
-    if cfg.parameter in v and v[cfg.parameter].variability != "tunable":
-        problems.append(f"parameter '{cfg.parameter}': variability is '{v[cfg.parameter].variability}', "
-                        "expected tunable (a rig changes it without a restart)")
-    for section, values in (("start", cfg.start), ("kick", cfg.kick)):
-        for name in values:
-            need(name, f"[{section}]", {"parameter", "input"})
-    for role, name in cfg.on_orbit_start.items():
-        if role not in ("angle", "rate"):
-            problems.append(f"[on_orbit_start] {role}: expected keys 'angle' and/or 'rate'")
-        need(name, f"[on_orbit_start] {role}", {"parameter"})
+        if need(name, "plant_torque", {"output", "local"}) and v[name].type != "Real":
+            problems.append(f"plant_torque '{name}': type {v[name].type}, expected Real")
+    if need(cfg.parameter, "parameter", {"parameter"}):
+        var = v[cfg.parameter]
+        if var.variability not in ("tunable", "fixed"):
+            problems.append(f"parameter '{cfg.parameter}': variability is '{var.variability}', expected tunable "
+                            "(set between steps) or fixed (re-instantiated at each value)")
+        if var.type != "Real":
+            problems.append(f"parameter '{cfg.parameter}': type {var.type}, expected Real")
+        for end in cfg.parameter_range:
+            in_range(cfg.parameter, "[parameter] range", end)
+    for name, value in cfg.start.items():
+        settable(name, "[start]", value)
+    for name, value in cfg.kick.start.items():
+        settable(name, "[kick] start", value)
+    for role in ("angle", "rate"):
+        name = getattr(cfg.on_orbit_start, role)
+        if name is not None:
+            settable(name, f"[on_orbit_start] {role}")
+    if cfg.parameter in cfg.start or cfg.parameter in cfg.kick.start:
+        problems.append(f"[start]/[kick] start: '{cfg.parameter}' is the bifurcation parameter; the master sets it")
+    if not cfg.kick.given:
+        problems.append("[kick]: give start values, a pulse or a drive (the open-loop sweep starts from a kick)")
+    st = cfg.study
+    if st is not None and st.separatrix_start is not None:
+        settable(st.separatrix_start, "[study] separatrix_start")
     if not fmu.capabilities.can_handle_variable_step:
         problems.append("FMU cannot handle variable communication steps (the master may shorten steps)")
     return problems
@@ -165,6 +200,9 @@ class Rig:
         self._rec_other = [i for i, t in enumerate(types) if t != "Real"]
         self.vr_torque = [f.vr(n) for n in self.torque_names]
         self.active = False
+        #: a tunable parameter is set between steps; a fixed one needs a new instance per value
+        self.tunable = f.variables[cfg.parameter].variability == "tunable"
+        self.value: float | None = None  # the parameter value of the running instance
 
     @property
     def supports_snapshots(self) -> bool:
@@ -179,6 +217,7 @@ class Rig:
         values[self.cfg.parameter] = parameter
         self.fmu.instantiate(values)
         self.active = True
+        self.value = parameter
 
     def _check_range(self, value: float) -> None:
         lo, hi = self.cfg.parameter_range
@@ -186,8 +225,13 @@ class Rig:
             raise ValueError(f"parameter {self.cfg.parameter}={value!r} outside the rig range [{lo}, {hi}]")
 
     def set_parameter(self, value: float) -> None:
+        """Change a tunable parameter of the running instance (FMI 2.0 allows nothing else after
+        initialisation); a fixed one is refused here: the caller restarts (Evaluator)."""
         self._check_range(value)
+        if not self.tunable:
+            raise RuntimeError(f"parameter {self.cfg.parameter} is fixed: restart the FMU to change it")
         self.fmu.set({self.cfg.parameter: value})
+        self.value = value
 
     def measure(self) -> tuple[float, float]:
         psi, om = self.fmu.get_reals(self.vr_meas)

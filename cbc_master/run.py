@@ -5,7 +5,6 @@ be called from Python with the same effect (tests do).
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import sys
 import time
@@ -22,6 +21,10 @@ from .rig import RigConfig, RigError
 from .service import EvaluationService
 
 
+class TraceFailed(RuntimeError):
+    """The trace found nothing to report (no stable cycle from the kick, ...): never a success."""
+
+
 def stderr_progress(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
@@ -33,8 +36,7 @@ def run_sweep(service: EvaluationService, journal: Journal, progress: Callable[[
         progress("open-loop sweep: taken from the journal")
         return [PointRecord(**p) for p in done["points"]], [tuple(x) for x in done["lost"]]
     ol = service.cfg.openloop
-    sw = open_loop_sweep(service, float(ol["start"]), float(ol["step"]), float(ol["down_to"]), float(ol["up_to"]),
-                         float(ol.get("alive", 0.0)), int(ol.get("bisect", 3)), progress=progress)
+    sw = open_loop_sweep(service, ol.start, ol.step, ol.down_to, ol.up_to, ol.alive, ol.bisect, progress=progress)
     journal.append({"kind": "sweep", "points": [asdict(p) for p in sw.points], "lost": sw.lost_between})
     return sw.points, sw.lost_between
 
@@ -46,7 +48,7 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     journal = Journal(out / "journal.jsonl", resume=resume)
-    rig_id = hashlib.sha1(repr(cfg).encode()).hexdigest()
+    rig_id = cfg.fingerprint()
     first = journal.find("meta")
     if first is None:
         journal.append({"kind": "meta", "rig": rig_id, "fmu": str(fmu)})
@@ -58,34 +60,38 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
     if corrector is None:
         from .correctors import make_corrector
 
-        corrector = make_corrector(str(cfg.continuation.get("corrector", "seed")))
+        corrector = make_corrector(cfg.continuation.corrector)
     c = cfg.continuation
     t0 = time.perf_counter()
+    path = ("tunable: set between steps of one instance" if service.rig.tunable else
+            "fixed: a new FMU instance at each parameter value, started near the orbit")
+    progress(f"parameter {cfg.parameter} is {path}")
     try:
         stable, lost = run_sweep(service, journal, progress)
-        start = next((p for p in stable if abs(p.parameter - float(c["start"])) < 1e-12), None)
+        if not stable:
+            raise TraceFailed(f"no stable cycle at {cfg.parameter}={cfg.openloop.start} from the kick: nothing to "
+                              "continue from (make the [kick] larger, or move [openloop] start)")
+        start = next((p for p in stable if abs(p.parameter - c.start) < 1e-9 * max(1.0, abs(c.start))), None)
         points = list(stable)
         reasons = {}
         if start is None:
-            reasons["start"] = f"no stable orbit at {cfg.parameter}={c['start']} to start from"
+            reasons["start"] = f"no stable orbit at {cfg.parameter}={c.start} to start from"
         else:
-            p0 = enter_unstable_branch(service, start, float(c.get("walk_step", 2 * c["A1_step"])), float(c["dA"]),
-                                       float(c["anchor_time"]), corrector, progress=progress)
+            p0 = enter_unstable_branch(service, start, c.walk_step or 2 * c.A1_step, c.dA, c.anchor_time, corrector,
+                                       progress=progress)
             if p0 is None:
                 reasons["start"] = "no unstable orbit found below the stable one"
             else:
                 points.append(p0)
                 progress(f"branch start: {cfg.parameter}={p0.parameter:.5g} A1={p0.A1:.5g} ({p0.stability})")
-                A1_max = float(c.get("A1_max", 1.1 * max(p.A1 for p in stable)))
-                n = max_points or int(c.get("max_points", 60))
+                A1_max = c.A1_max or 1.1 * max(p.A1 for p in stable)
+                n = max_points or c.max_points
                 for direction, name in ((-1, "down"), (+1, "up")):
                     ol = cfg.openloop
-                    window = (float(ol.get("down_to", -math.inf)), float(ol.get("up_to", math.inf)))
-                    new, why = trace(service, [p0], direction, float(c["A1_step"]), float(c["A1_min"]), A1_max,
-                                     float(c["dV"]), float(c["anchor_time"]), corrector, max_points=n,
-                                     progress=progress, arclength=bool(c.get("arclength", True)),
-                                     parameter_window=window,
-                                     points_after_fold=int(c.get("points_after_fold", 10**9)))
+                    new, why = trace(service, [p0], direction, c.A1_step, c.A1_min, A1_max, c.dV, c.anchor_time,
+                                     corrector, max_points=n, progress=progress, arclength=c.arclength,
+                                     parameter_window=(ol.down_to, ol.up_to),
+                                     points_after_fold=10**9 if c.points_after_fold is None else c.points_after_fold)
                     for i, p in enumerate(new, start=1):
                         p.seq = direction * i
                     points += new
@@ -93,12 +99,14 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                     progress(f"trace {name}: {why}")
         meta = {"parameter": cfg.parameter, "rig": cfg.source, "fmu": str(fmu), "corrector": corrector.name,
                 "fold_bracket_open_loop": lost, "stop_reasons": reasons,
+                "parameter_path": path, "restarts": service.cost.restarts,
                 "evaluations": service.cost.evaluations, "sim_time": service.cost.sim_time,
                 "wall_time": time.perf_counter() - t0}
+        if not service.rig.tunable:
+            progress(f"fixed parameter: {service.cost.restarts} new FMU instances")
         write_branch(points, out, "branch", meta)
-        plot = cfg.continuation.get("plot", {})
-        bifurcation_plot(points, out / "bifurcation.png", cfg.parameter, float(plot.get("scale", 1.0)),
-                         str(plot.get("unit", "")),
+        plot = cfg.continuation.plot
+        bifurcation_plot(points, out / "bifurcation.png", cfg.parameter, plot.scale, plot.unit,
                          marks={"fold (open loop)": lost[0][0] if lost else math.nan})
         progress(f"wrote {out / 'branch.csv'}, {out / 'branch.json'}, {out / 'bifurcation.png'}")
         return meta

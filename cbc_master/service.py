@@ -42,10 +42,11 @@ class Cost:
     sim_time: float = 0.0
     wall_time: float = 0.0
     replayed: int = 0
+    restarts: int = 0   # new FMU instances made to change a fixed parameter
 
     def __sub__(self, other: "Cost") -> "Cost":
         return Cost(self.evaluations - other.evaluations, self.sim_time - other.sim_time,
-                    self.wall_time - other.wall_time, self.replayed - other.replayed)
+                    self.wall_time - other.wall_time, self.replayed - other.replayed, self.restarts - other.restarts)
 
     def copy(self) -> "Cost":
         return Cost(**asdict(self))
@@ -123,6 +124,7 @@ class EvaluationService:
     def _count(self, r: EvalResult) -> EvalResult:
         self.cost.evaluations += 1
         self.cost.sim_time += r.sim_time
+        self.cost.restarts += r.restarts
         return r
 
     def _finish(self, req: EvalRequest, res: dict, out: list, i: int) -> None:

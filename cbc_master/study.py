@@ -13,7 +13,6 @@ import math
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
@@ -41,12 +40,12 @@ def ensure_fmu(cfg: RigConfig, progress: Callable[[str], None]) -> Path:
     """Build the FMU with the study's build command when it is missing or older than its sources."""
     st = cfg.study
     fmu = Path(cfg.fmu)
-    inputs = [Path(_resolve(cfg, s)) for s in st.get("build_inputs", [])]
+    inputs = [Path(_resolve(cfg, s)) for s in st.build_inputs]
     newest = max((f.stat().st_mtime for p in inputs for f in ([p] if p.is_file() else p.rglob("*.py"))),
                  default=0.0)
     if fmu.exists() and fmu.stat().st_mtime >= newest:
         return fmu
-    cmd = [_resolve(cfg, a) for a in st.get("build_command", [])]
+    cmd = [_resolve(cfg, a) for a in st.build_command]
     if not cmd:
         raise RigError([f"FMU {fmu} missing and the rig file's [study] has no build_command"])
     progress(f"building the FMU: {' '.join(cmd)}")
@@ -55,7 +54,7 @@ def ensure_fmu(cfg: RigConfig, progress: Callable[[str], None]) -> Path:
 
 
 def linear_boundary(cfg: RigConfig) -> dict:
-    cmd = [_resolve(cfg, a) for a in cfg.study["critical_command"]]
+    cmd = [_resolve(cfg, a) for a in cfg.study.critical_command]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out)
 
@@ -67,7 +66,7 @@ def separatrix(service: EvaluationService, parameter: float, start_name: str, lo
     gate = (4, 1e-9, 1e-9, duration)  # never 'settled': run the full duration, judge the end
 
     def grows(w: float) -> bool:
-        r = service.evaluate([EvalRequest(parameter, 0.0, 0.0, 1.0, control=False, kick=True, gate=gate,
+        r = service.evaluate([EvalRequest(parameter, 0.0, 0.0, 1.0, control=False, gate=gate,
                                           start="continue", start_values=((start_name, w),))])[0]
         return r.periods > 0 and r.A1 > 0.5 * stable_A1
 
@@ -121,11 +120,10 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
               progress: Callable[[str], None] = stderr_progress) -> dict:
     t_start = time.perf_counter()
     cfg = RigConfig.from_toml(rig_path)
-    if quick and cfg.study.get("quick"):
-        q = cfg.study["quick"]
-        cfg = replace(cfg, openloop={**cfg.openloop, **q.get("openloop", {})},
-                      continuation={**cfg.continuation, **q.get("continuation", {})},
-                      study={**cfg.study, **{k: v for k, v in q.items() if k not in ("openloop", "continuation")}})
+    if cfg.study is None:
+        raise RigError([f"{rig_path}: no [study] section (reproduce needs one)"])
+    if quick:
+        cfg = cfg.with_quick()
     st = cfg.study
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -142,21 +140,20 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     stable = [p for p in points if p.branch == "stable-openloop"]
     unstable = _unstable_side(points)
     sep = []
-    for V in st.get("separatrix_parameters", []):
+    for V in st.separatrix_parameters:
         A_s = _interp(stable, V, "A1")
         if not math.isfinite(A_s):
             continue
-        lo, hi = st.get("separatrix_range", [0.0, 1.0])
-        r = separatrix(service, float(V), st["separatrix_start"], float(lo), float(hi), A_s,
-                       float(st.get("separatrix_time", 15.0)), int(st.get("separatrix_bisections", 8)))
+        lo, hi = st.separatrix_range
+        r = separatrix(service, V, st.separatrix_start, lo, hi, A_s, st.separatrix_time, st.separatrix_bisections)
         r["cbc_A1"] = _interp(unstable, V, "A1")
         r["cbc_rate_amplitude"] = _interp(unstable, V, "A1") * _interp(unstable, V, "omega")
         sep.append(r)
-        progress(f"separatrix at {cfg.parameter}={V}: initial {st['separatrix_start']} in "
+        progress(f"separatrix at {cfg.parameter}={V}: initial {st.separatrix_start} in "
                  f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
     orbits = []
-    K = make_corrector(str(cfg.continuation.get("corrector", "seed"))).harmonics  # hold as the trace did
-    for label, V, kind in st.get("orbits", []):
+    K = make_corrector(cfg.continuation.corrector).harmonics  # hold as the trace did
+    for label, V, kind in st.orbits:
         if kind == "stable":
             req = EvalRequest(float(V), 0.0, 0.0, 1.0, control=False, kick=True, keep_series=True,
                               gate=(8, 2e-3, 5e-3, 60.0), start="continue")
@@ -174,7 +171,7 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     journal.close()
 
     # ---- figures ------------------------------------------------------------------------------------
-    scale, unit = float(st.get("angle_scale", 1.0)), str(st.get("angle_unit", ""))
+    scale, unit = st.angle_scale, st.angle_unit
     fold_ol = meta["fold_bracket_open_loop"][0][0] if meta["fold_bracket_open_loop"] else math.nan
     fold_cbc = min((p.parameter for p in unstable), default=math.nan)
     marks = {f"{cfg.parameter}_cr (linear)": lin["V_cr"], "fold (open loop)": fold_ol}
@@ -192,7 +189,7 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     fig.tight_layout()
     fig.savefig(out / "bifurcation.png", dpi=130)
     plt.close(fig)
-    regions = st.get("map")
+    regions = st.map.model_dump() if st.map else None
     if orbits:
         orbit_figure([(lab, s, cap, 2 * math.pi / r.omega) for lab, s, cap, r in orbits], out / "orbits.png", scale,
                      unit, regions)
@@ -204,7 +201,7 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     lowest = min(unstable, key=lambda p: p.A1) if unstable else None
     low = sorted(unstable, key=lambda p: p.A1)[:4]
     V0, V0_poly = extrapolate_to_zero_amplitude([p.A1 for p in low], [p.parameter for p in low])
-    full_key = (regions or {}).get("full")
+    full_key = regions["full"] if regions else None
     first_full = None
     if full_key:
         # along the branch from the Hopf point: the unstable side up to the fold, then beyond it
@@ -246,10 +243,10 @@ def _git_commit(out: Path) -> str:
 
 def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, unit: str, rig_path, quick,
             commit: str) -> str:
-    seed = cfg.study.get("seed", {})
+    seed = cfg.study.seed
     P = cfg.parameter
     f = lambda x, d=4: "n/a" if x is None or not math.isfinite(x) else f"{x:.{d}g}"  # noqa: E731
-    lines = [f"# {cfg.study.get('title', 'Study')}", "",
+    lines = [f"# {cfg.study.title}", "",
              f"Produced by `cbc-master reproduce --rig {rig_path}{' --quick' if quick else ''}` at commit "
              f"`{commit}`, corrector `{n['corrector']}`, wall time {n['wall_time']:.0f} s.", "",
              "| quantity | this run | the seed |", "|---|---|---|"]
@@ -287,7 +284,7 @@ def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, un
         lines.append(f"| {o['label']} | {o['caption']} | {f(scale * o['A1'])} {unit} | {f(o['omega'] / 2 / math.pi)} Hz "
                      f"| {'n/a' if fs is None else f'{100 * fs:.1f} %'} |")
     lines += ["", "## Separatrix cross-check (the seed's Sect. 4.2)", "",
-              f"Open-loop runs from the initial value `{cfg.study.get('separatrix_start')}` (all else at rest), "
+              f"Open-loop runs from the initial value `{cfg.study.separatrix_start}` (all else at rest), "
               "bisected between a run that decays and one that reaches the stable cycle; compared with the rate "
               "amplitude omega*A1 of the CBC orbit at the same parameter.", "",
               f"| {P} | critical initial rate | CBC orbit rate amplitude | ratio |", "|---|---|---|---|"]
@@ -297,7 +294,7 @@ def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, un
                      f"{f(r['cbc_rate_amplitude'])} | {f(mid / r['cbc_rate_amplitude'], 3)} |")
     lines += ["", "Files: `bifurcation.csv`, `bifurcation.json` (every point with the master's per-point record), "
               "`bifurcation.png`, `orbits.png`, `numbers.json`, `run/` (the trace's journal and branch files)."]
-    notes = cfg.study.get("notes", [])
+    notes = cfg.study.notes
     if notes:
         lines += ["", "## Notes", ""] + [f"- {x}" for x in notes]
     return "\n".join(lines) + "\n"

@@ -48,7 +48,7 @@ def branch_numbers(out: Path) -> list[tuple]:
 # ---- rig file ---------------------------------------------------------------------------------
 def test_rig_mismatches_are_reported_by_name(tyre_fmu):
     doc = tomllib.loads(TYRE_RIG.read_text())
-    doc["signals"].update(input="psi", angle="yaw", parameter="a", record=["full_sliding", "nope"])
+    doc["signals"].update(input="psi", angle="yaw", parameter="F_tyre", record=["full_sliding", "nope"])
     doc["start"]["Omega"] = 1.0
     cfg = RigConfig.from_dict(doc)
     problems = check_rig(cfg, PlantFMU(tyre_fmu))
@@ -56,15 +56,16 @@ def test_rig_mismatches_are_reported_by_name(tyre_fmu):
     assert "input 'psi': causality is 'output'" in text
     assert "angle 'yaw': unknown variable" in text
     assert "record 'nope': unknown variable" in text
-    assert "parameter 'a': variability is 'fixed', expected tunable" in text
-    assert "[start] 'Omega': causality is 'output'" in text
+    assert "parameter 'F_tyre': causality is 'output', expected parameter" in text
+    assert "[start] 'Omega': causality 'output', variability 'continuous', initial 'calculated'" in text
+    assert "initial = exact or approx" in text  # the refusal quotes the FMI rule
     with pytest.raises(RigError):
         Rig(cfg, tyre_fmu)
 
 
 def test_malformed_rig_file_lists_every_missing_field():
     with pytest.raises(RigError) as e:
-        RigConfig.from_dict({"signals": {"angle": "x"}, "step": {"dt": -1}})
+        RigConfig.from_dict({"signals": {"angle": "x"}, "step": {"dt": -1}, "control": {}})
     msg = str(e.value)
     for word in ("input", "rate", "parameter", "dt=-1", "kp", "kd"):
         assert word in msg
@@ -78,7 +79,7 @@ def test_shipped_tyre_rig_fits_the_tyre_fmu(tyre_fmu):
 # ---- failures ---------------------------------------------------------------------------------
 def test_step_failure_ends_the_evaluation_with_a_message_and_keeps_the_journal(hopf_fmu, tmp_path):
     doc = tomllib.loads((EXAMPLE / "hopf_oscillator.rig.toml").read_text())
-    doc["kick"] = {"x0": 1e6}  # the cubic stiffness makes this explode within one step
+    doc["kick"] = {"start": {"x0": 1e6}}  # the cubic stiffness makes this explode within one step
     cfg = RigConfig.from_dict(doc)
     journal = Journal(tmp_path / "journal.jsonl")
     service = EvaluationService(cfg, hopf_fmu, journal)
@@ -116,13 +117,14 @@ def test_killed_run_resumes_to_the_same_branch(hopf_fmu, tmp_path):
     rig = small_rig(tmp_path, hopf_fmu)
     ref_out = tmp_path / "ref"
     run_trace(RigConfig.from_toml(rig), hopf_fmu, ref_out, progress=lambda m: None)
+    n_ref = (ref_out / "journal.jsonl").read_text().count('"kind": "eval"')
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(rig), "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     journal = out / "journal.jsonl"
     deadline = time.time() + 120
     while time.time() < deadline:  # kill mid-branch: after the sweep and some CBC evaluations
-        if journal.exists() and journal.read_text().count('"kind": "eval"') >= 40:
+        if journal.exists() and journal.read_text().count('"kind": "eval"') >= n_ref // 2:
             break
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)

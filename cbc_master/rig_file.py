@@ -1,0 +1,457 @@
+"""The rig file's typed format: one pydantic model per TOML section, validated once at the edge.
+
+Why pydantic: every key's type, unit, default and allowed range is declared in one place (here), unknown
+keys are refused, and a setting that passes validation cannot fail later. ``docs/rig-file.md`` is rendered
+from these models (:func:`reference_markdown`; a test keeps it in step). Checks that need the FMU's model
+description (names, causality, variability) are in :mod:`cbc_master.rig`.
+"""
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from annotated_types import Ge, Gt, Le, Lt
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
+
+#: every corrector, with its one-line description (the CLI help lists these)
+CORRECTOR_HELP: dict[str, str] = {
+    "secant": "shape-matched target, secant steps on the zero problem, mesh fallback near folds (default, unbiased)",
+    "harmonic": "shape-matched target, the seed's 7-node mesh and cubic fit (unbiased, ~2x the cost of secant)",
+    "release": "hold, release and fit the open-loop growth rate on a mesh (unbiased, slow)",
+    "release-harmonic": "release test from a shape-matched hold (unbiased, slow)",
+    "release-bisection": "release test by classification (grows/decays), bisection in the parameter",
+    "seed": "the seed's corrector: one-harmonic target, 7-node mesh (biased where orbits are not sinusoidal)",
+}
+CorrectorName = Literal["secant", "harmonic", "release", "release-harmonic", "release-bisection", "seed"]
+DEFAULT_CORRECTOR = "secant"
+
+
+class RigError(ValueError):
+    """The rig file does not fit the FMU (or is malformed); lists every problem found."""
+
+    def __init__(self, problems: list[str]):
+        super().__init__("rig file problems:\n  - " + "\n  - ".join(problems))
+        self.problems = problems
+
+
+def _unit(unit: str, description: str, **kw: Any) -> Any:
+    return Field(description=description, json_schema_extra={"unit": unit}, **kw)
+
+
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Positive = Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0)]
+NonNegative = Annotated[float, Strict(), Field(allow_inf_nan=False), Ge(0)]
+Label = Annotated[str, Strict()]
+Kind = Literal["stable", "unstable"]
+
+
+class Section(BaseModel):
+    """Strict: no unknown keys, no coercion ("4" is not 4, true is not 1.0), no NaN or infinity."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+
+class FmuSection(Section):
+    path: str | None = _unit("", "plant FMU, relative to the rig file (or give --fmu)", default=None)
+
+
+class Signals(Section):
+    input: str = _unit("", "input the controller drives (causality input, Real)")
+    angle: str = _unit("", "measured displacement (output)")
+    rate: str = _unit("", "measured rate of the displacement (output)")
+    parameter: str = _unit("", "bifurcation parameter (causality parameter; tunable, or fixed: re-instantiated)")
+    record: list[str] = _unit("", "extra outputs or locals recorded per period (means in branch files)",
+                              default_factory=list)
+    plant_torque: dict[str, Finite] = _unit("", "weights of outputs whose sum is the plant's own torque "
+                                                "(non-invasiveness ratio); empty: not reported",
+                                            default_factory=dict)
+
+
+class StepSection(Section):
+    dt: Annotated[float, Field(allow_inf_nan=False), Gt(0), Le(10.0)] = _unit("s", "communication step")
+
+
+class Control(Section):
+    kp: Finite = _unit("input/angle", "proportional gain on the angle error")
+    kd: Finite = _unit("input s/angle", "derivative gain on the rate error")
+
+
+class ParameterSection(Section):
+    range: tuple[Finite, Finite] = _unit("parameter", "[min, max] the master may set; min < max", strict=False)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "ParameterSection":
+        if not self.range[0] < self.range[1]:
+            raise ValueError(f"range={list(self.range)}: must be [min, max] with min < max")
+        return self
+
+
+class Pulse(Section):
+    torque: Finite = _unit("input", "amplitude of the pulse on the input")
+    duration: Positive = _unit("s", "length of the pulse; then the plant is released")
+
+
+class Drive(Section):
+    amplitude: Positive = _unit("angle", "first-harmonic amplitude the closed loop drives the plant to")
+    omega: Positive = _unit("rad/s", "angular frequency guess of the driven orbit (then tracked)")
+    duration: Positive = _unit("s", "length of the closed-loop drive; then the plant is released")
+
+
+class Kick(Section):
+    """A large excitation that reaches the stable cycle: start values, a torque pulse, or a drive."""
+
+    start: dict[str, Finite] = _unit("", "start values of the kicked cold start (FMI-settable before "
+                                         "initialisation: parameters, inputs, outputs/locals with initial "
+                                         "exact or approx)", default_factory=dict)
+    pulse: Pulse | None = _unit("", "torque pulse through the input after the cold start", default=None)
+    drive: Drive | None = _unit("", "closed-loop drive to an amplitude after the cold start", default=None)
+
+    @model_validator(mode="after")
+    def _one_way(self) -> "Kick":
+        if self.pulse is not None and self.drive is not None:
+            raise ValueError("give either pulse or drive, not both")
+        return self
+
+    @property
+    def given(self) -> bool:
+        return bool(self.start) or self.pulse is not None or self.drive is not None
+
+
+class OnOrbitStart(Section):
+    angle: str | None = _unit("", "start value set to the target's mean angle A0", default=None)
+    rate: str | None = _unit("", "start value set to the target's rate amplitude omega*A1", default=None)
+
+
+class MeasureSettings(Section):
+    """Steady-state gate and time-outs of closed-loop evaluations (see measure.py)."""
+
+    window: Annotated[int, Ge(2), Le(100)] = _unit("periods", "periods per averaging window", default=4)
+    tol_amplitude: Positive = _unit("angle", "settled when window means of A1, A0 change less than this",
+                                    default=2e-4)
+    tol_relative: NonNegative = _unit("1", "... plus this fraction of A1 (orbits that never settle exactly)",
+                                      default=0.0)
+    tol_omega: Positive = _unit("1", "... and omega changes less than this (relative)", default=1e-3)
+    max_time: Positive = _unit("s", "simulated time before an evaluation is declared unsettled", default=40.0)
+    skip: Annotated[int, Ge(0), Le(1000)] = _unit("periods", "first periods ignored (transient)", default=2)
+
+
+class OpenLoop(Section):
+    """The stable branch: kick at ``start``, then run on while stepping the parameter down and up."""
+
+    start: Finite = _unit("parameter", "parameter of the first (kicked) open-loop run")
+    step: Positive = _unit("parameter", "parameter step of the sweep")
+    down_to: Finite = _unit("parameter", "lowest parameter of the sweep")
+    up_to: Finite = _unit("parameter", "highest parameter of the sweep")
+    alive: NonNegative = _unit("angle", "below this amplitude the cycle has disappeared", default=0.0)
+    bisect: Annotated[int, Ge(0), Le(30)] = _unit("", "bisections of the bracket where the cycle is lost",
+                                                  default=3)
+    window: Annotated[int, Ge(2), Le(100)] = _unit("periods", "gate window of open-loop runs", default=8)
+    tol_amplitude: Positive = _unit("angle", "gate tolerance on A1 of open-loop runs", default=2e-3)
+    tol_omega: Positive = _unit("1", "gate tolerance on omega (relative) of open-loop runs", default=5e-3)
+    max_time: Positive = _unit("s", "longest open-loop run", default=60.0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "OpenLoop":
+        if not self.down_to <= self.start <= self.up_to:
+            raise ValueError(f"start={self.start} must lie in [down_to, up_to] = [{self.down_to}, {self.up_to}]")
+        return self
+
+    @property
+    def gate(self) -> tuple[int, float, float, float]:
+        return (self.window, self.tol_amplitude, self.tol_omega, self.max_time)
+
+
+class Plot(Section):
+    scale: Positive = _unit("", "factor from the angle's unit to the plot's", default=1.0)
+    unit: str = _unit("", "unit label of the plot's amplitude axis", default="")
+
+
+class Continuation(Section):
+    """The unstable branch by CBC, entered from the stable orbit at ``start``."""
+
+    start: Finite = _unit("parameter", "where the unstable branch is entered (a point of the open-loop sweep)")
+    A1_step: Positive = _unit("angle", "target-amplitude step")
+    A1_min: Positive = _unit("angle", "stop the descent towards the Hopf point here")
+    A1_max: Positive | None = _unit("angle", "stop the ascent here (default 1.1 x largest stable A1)", default=None)
+    dV: Positive = _unit("parameter", "half-width of the parameter mesh")
+    dA: Positive = _unit("angle", "half-width of the amplitude mesh (branch entry)")
+    anchor_time: Positive = _unit("s", "closed-loop run that makes the warm start of each step")
+    walk_step: Positive | None = _unit("angle", "amplitude step entering the branch (default 2 x A1_step)",
+                                       default=None)
+    points_after_fold: Annotated[int, Ge(0)] | None = _unit("", "stop this many points past the fold", default=None)
+    max_points: Annotated[int, Ge(1), Le(10000)] = _unit("", "most CBC points per direction", default=60)
+    arclength: bool = _unit("", "pseudo-arclength steps (else fixed amplitude steps)", default=True)
+    corrector: CorrectorName = _unit("", "corrector: " + "; ".join(f"{k}: {v}" for k, v in CORRECTOR_HELP.items()),
+                                     default=DEFAULT_CORRECTOR)
+    certificate_delta: Positive = _unit("1", "release offsets of the stability certificate, fraction of A1",
+                                        default=0.03)
+    certificate_delta_min: Positive = _unit("angle", "smallest release offset", default=1e-3)
+    certificate_periods: Positive = _unit("periods", "open-loop periods of each certificate release", default=12.0)
+    certificate_min_rate: NonNegative = _unit("1/s", "net release growth rates below this are noise", default=0.0)
+    plot: Plot = _unit("", "amplitude axis of bifurcation.png", default_factory=Plot)
+
+    @model_validator(mode="after")
+    def _amplitudes(self) -> "Continuation":
+        if self.A1_max is not None and not self.A1_min < self.A1_max:
+            raise ValueError(f"A1_min={self.A1_min} must be < A1_max={self.A1_max}")
+        return self
+
+
+class OrbitSpec(Section):
+    label: str
+    parameter: Finite
+    kind: Literal["stable", "unstable"]
+
+
+class RegionMap(Section):
+    front: str
+    rear: str
+    split: str
+    full: str
+    half_length: Positive
+
+
+class QuickOverrides(Section):
+    """Coarser settings for ``reproduce --quick``; each key replaces the one of the full study."""
+
+    separatrix_parameters: list[Finite] | None = None
+    separatrix_bisections: Annotated[int, Ge(0), Le(30)] | None = None
+    separatrix_time: Positive | None = None
+    openloop: dict[str, Any] = Field(default_factory=dict)
+    continuation: dict[str, Any] = Field(default_factory=dict)
+
+
+class Study(Section):
+    """``cbc-master reproduce``: how to build the FMU, the linear boundary, the figures and the report."""
+
+    title: str = _unit("", "report title", default="Study")
+    build_command: list[str] = _unit("", "command that builds the FMU ({python}: this interpreter)",
+                                     default_factory=list)
+    build_inputs: list[str] = _unit("", "files/folders whose change triggers a rebuild", default_factory=list)
+    critical_command: list[str] = _unit("", "command printing JSON {V_cr, omega}: the linear boundary")
+    angle_scale: Positive = _unit("", "factor from the angle's unit to the report's", default=1.0)
+    angle_unit: str = _unit("", "unit label of the report's amplitudes", default="")
+    separatrix_parameters: list[Finite] = _unit("parameter", "where the separatrix is bisected",
+                                                default_factory=list)
+    separatrix_start: str | None = _unit("", "start value bisected (FMI-settable before initialisation)",
+                                         default=None)
+    separatrix_range: tuple[Finite, Finite] = _unit("", "[decays, grows] bracket of the start value",
+                                                    default=(0.0, 1.0), strict=False)
+    separatrix_bisections: Annotated[int, Ge(0), Le(30)] = _unit("", "bisections", default=8)
+    separatrix_time: Positive = _unit("s", "length of each separatrix run", default=15.0)
+    orbits: list[Annotated[tuple[Label, Finite, Kind], Strict(False)]] = _unit(
+        "", "orbit figures: [label, parameter, \"stable\" or \"unstable\"]", default_factory=list, strict=False)
+    map: RegionMap | None = _unit("", "outputs that bound the sliding regions (sliding-map figure)", default=None)
+    notes: list[str] = _unit("", "notes at the end of the report", default_factory=list)
+    seed: dict[str, str] = _unit("", "the seed's statements the report compares with", default_factory=dict)
+    quick: QuickOverrides | None = _unit("", "coarse settings for --quick", default=None)
+
+    @model_validator(mode="after")
+    def _separatrix(self) -> "Study":
+        if self.separatrix_parameters and self.separatrix_start is None:
+            raise ValueError("separatrix_parameters given without separatrix_start")
+        return self
+
+
+class RigFile(Section):
+    """The whole rig file."""
+
+    fmu: FmuSection = Field(default_factory=FmuSection)
+    signals: Signals
+    step: StepSection
+    control: Control
+    parameter: ParameterSection
+    start: dict[str, Finite] = _unit("", "start values of every cold start (FMI-settable before initialisation)",
+                                     default_factory=dict)
+    kick: Kick = Field(default_factory=Kick)
+    on_orbit_start: OnOrbitStart = Field(default_factory=OnOrbitStart)
+    measure: MeasureSettings = Field(default_factory=MeasureSettings)
+    openloop: OpenLoop
+    continuation: Continuation
+    study: Study | None = None
+
+    @model_validator(mode="after")
+    def _cross(self) -> "RigFile":
+        lo, hi = self.parameter.range
+        ol, c = self.openloop, self.continuation
+        problems = []
+        for name, v in (("openloop.start", ol.start), ("openloop.down_to", ol.down_to),
+                        ("openloop.up_to", ol.up_to), ("continuation.start", c.start)):
+            if not lo <= v <= hi:
+                problems.append(f"{name}={v} outside [parameter] range [{lo}, {hi}]")
+        k = (c.start - ol.start) / ol.step
+        if abs(k - round(k)) > 1e-6 or not ol.down_to - 1e-12 <= c.start <= ol.up_to + 1e-12:
+            problems.append(f"continuation.start={c.start} is not a point of the open-loop sweep "
+                            f"(openloop.start + k*step within [down_to, up_to])")
+        if self.study is not None:
+            for v in self.study.separatrix_parameters:
+                if not lo <= v <= hi:
+                    problems.append(f"study.separatrix_parameters: {v} outside [parameter] range [{lo}, {hi}]")
+            for label, v, _ in self.study.orbits:
+                if not lo <= v <= hi:
+                    problems.append(f"study.orbits {label}: {v} outside [parameter] range [{lo}, {hi}]")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def with_quick(self) -> "RigFile":
+        """The study's --quick variant (validated like the full one)."""
+        if self.study is None or self.study.quick is None:
+            return self
+        q = self.study.quick
+        doc = self.model_dump(mode="python")
+        doc["openloop"].update(q.openloop)
+        doc["continuation"].update(q.continuation)
+        for key in ("separatrix_parameters", "separatrix_bisections", "separatrix_time"):
+            if getattr(q, key) is not None:
+                doc["study"][key] = getattr(q, key)
+        doc["study"]["quick"] = None
+        return parse_rig(doc, "[study.quick] variant")
+
+
+# ---- parsing with messages that name the key ------------------------------------------------------------
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The section model a location points into (for 'did you mean')."""
+    model: Any = RigFile
+    for part in loc[:-1]:
+        if isinstance(part, int) or model is None:
+            return None
+        f = model.model_fields.get(part)
+        if f is None:
+            return None
+        ann = f.annotation
+        args = getattr(ann, "__args__", ())
+        cand = [a for a in (ann, *args) if isinstance(a, type) and issubclass(a, BaseModel)]
+        model = cand[0] if cand else None
+    return model
+
+
+def _messages(err: ValidationError, source: str) -> list[str]:
+    out = []
+    for e in err.errors():
+        loc = tuple(e["loc"])
+        where = _where(loc)
+        if e["type"] == "extra_forbidden":
+            model = _model_at(loc)
+            known = list(model.model_fields) if model else []
+            hint = difflib.get_close_matches(str(loc[-1]), known, n=1)
+            out.append(f"{where}: unknown key" + (f" (did you mean '{hint[0]}'?)" if hint else
+                                                  (f" (known: {', '.join(known)})" if known else "")))
+        elif e["type"] == "missing":
+            out.append(f"{where}: missing")
+        else:
+            msg = e["msg"].removeprefix("Value error, ")
+            out.append(f"{where}={e.get('input')!r}: {msg}" if e["type"] != "value_error" or len(loc) > 1
+                       else f"{where}: {msg}")
+    return [f"{source}: {m}" for m in out]
+
+
+def _where(loc: tuple) -> str:
+    if not loc:
+        return "rig file"
+    head, rest = str(loc[0]), [str(x) for x in loc[1:]]
+    return f"[{head}] {'.'.join(rest)}" if rest else f"[{head}]"
+
+
+def parse_rig(doc: dict, source: str = "<dict>") -> RigFile:
+    """Validate a parsed rig file; every problem is reported at once, by key."""
+    if not isinstance(doc, dict):
+        raise RigError([f"{source}: not a table of sections"])
+    try:
+        rig = RigFile.model_validate(doc)
+    except ValidationError as e:
+        raise RigError(_messages(e, source)) from None
+    rig.with_quick()  # the --quick variant must be valid too
+    return rig
+
+
+def load_rig_file(path: str | Path) -> RigFile:
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except FileNotFoundError:
+        raise RigError([f"rig file {path} not found"]) from None
+    except IsADirectoryError:
+        raise RigError([f"rig file {path} is a folder"]) from None
+    except tomllib.TOMLDecodeError as e:
+        raise RigError([f"{path}: not valid TOML: {e}"]) from None
+    return parse_rig(doc, str(path))
+
+
+# ---- the reference page ----------------------------------------------------------------------------------
+def _bounds_of(items) -> list[str]:
+    parts = []
+    for m in items:
+        for cls, sym, attr in ((Gt, ">", "gt"), (Ge, ">=", "ge"), (Lt, "<", "lt"), (Le, "<=", "le")):
+            if isinstance(m, cls):
+                parts.append(f"{sym} {getattr(m, attr)}")
+    return parts
+
+
+def _bounds(info) -> str:
+    parts = _bounds_of(info.metadata)
+    for arg in typing.get_args(info.annotation):  # an optional bounded value
+        if typing.get_origin(arg) is Annotated:
+            parts += _bounds_of(typing.get_args(arg)[1:])
+    return ", ".join(parts)
+
+
+def _type_name(ann: Any) -> str:
+    origin, args = typing.get_origin(ann), typing.get_args(ann)
+    if origin is Annotated:
+        return _type_name(args[0])
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in args)
+    if origin is Literal:
+        return "one of " + ", ".join(f"`{a}`" for a in args)
+    if origin in (list, tuple, dict):
+        inner = ", ".join(_type_name(a) for a in args)
+        return f"{origin.__name__}[{inner}]"
+    if ann is type(None):
+        return "none"
+    return getattr(ann, "__name__", str(ann))
+
+
+def _default(info) -> str:
+    if info.is_required():
+        return "required"
+    if info.default_factory is not None:
+        v = info.default_factory()
+        return "{}" if v == {} else ("[]" if v == [] else "see section")
+    v = info.default
+    return "none" if v is None else (f"`{v!r}`" if not isinstance(v, float) or math.isfinite(v) else str(v))
+
+
+def reference_markdown() -> str:
+    """The key reference of docs/rig-file.md, rendered from the models (kept in step by a test)."""
+    sections = [("fmu", FmuSection), ("signals", Signals), ("step", StepSection), ("control", Control),
+                ("parameter", ParameterSection), ("kick", Kick), ("kick.pulse", Pulse), ("kick.drive", Drive),
+                ("on_orbit_start", OnOrbitStart), ("measure", MeasureSettings), ("openloop", OpenLoop),
+                ("continuation", Continuation), ("continuation.plot", Plot), ("study", Study),
+                ("study.map", RegionMap), ("study.quick", QuickOverrides)]
+    lines = ["<!-- generated by cbc_master.rig_file.reference_markdown(); edit the models, not this table -->", ""]
+    for name, model in sections:
+        lines += [f"### [{name}]", ""]
+        doc = (model.__doc__ or "").strip()
+        if doc and model not in (Section,):
+            lines += [doc.splitlines()[0], ""]
+        lines += ["| key | type | unit | default | allowed | meaning |", "|---|---|---|---|---|---|"]
+        for key, info in model.model_fields.items():
+            extra = info.json_schema_extra or {}
+            ann = info.annotation
+            lines.append(f"| `{key}` | {_type_name(ann)} | {extra.get('unit', '')} | {_default(info)} | "
+                         f"{_bounds(info) or '-'} | {info.description or ''} |")
+        lines.append("")
+    lines += ["### [start]", "", "A table of start values, `name = number`: "
+              + RigFile.model_fields["start"].description + ".", ""]
+    return "\n".join(lines)
+
+
+__all__ = ["CORRECTOR_HELP", "DEFAULT_CORRECTOR", "RigError", "RigFile", "MeasureSettings", "parse_rig",
+           "load_rig_file", "reference_markdown"]
