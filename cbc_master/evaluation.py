@@ -130,8 +130,26 @@ class Evaluator:
             for _ in range(n):
                 rig.step(kick.pulse.torque)
         elif kick.drive is not None:
-            d = kick.drive
-            _run(rig, PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, d.amplitude, 0.0, d.omega), d.duration, None)
+            self._drive(kick.drive)
+
+    def _drive(self, d) -> None:
+        """Closed-loop drive to the amplitude d.amplitude. From rest the measured phase is undefined,
+        so until the plant moves (1 % of the amplitude) the target's phase runs with time instead."""
+        rig = self.rig
+        ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, d.amplitude, 0.0, d.omega)
+        t0 = rig.fmu.time
+        n = max(1, round(d.duration / rig.cfg.dt))
+        moving = False
+        for _ in range(n):
+            x, v = rig.measure()
+            moving = moving or math.hypot(x, v / d.omega) >= 0.01 * d.amplitude
+            if moving:
+                u = ctl.torque(x, v)[0]
+            else:
+                phi = -d.omega * (rig.fmu.time - t0)
+                u = (rig.cfg.kp * (d.amplitude * math.cos(phi) - x)
+                     + rig.cfg.kd * (d.omega * d.amplitude * math.sin(phi) - v))
+            rig.step(u)
 
     def _restart_near(self, parameter: float, A1: float, A0: float, omega: float) -> None:
         """A new instance at ``parameter`` near the orbit (A1, A0, omega): on-orbit start values where
