@@ -31,10 +31,10 @@ def measure(fmu: Path, workers: int, n_points: int, corrector_name: str) -> dict
         corr = make_corrector(corrector_name)
         sw = open_loop_sweep(svc, 1.5, 0.1, 1.5, 1.5, 0.02)
         t0 = time.perf_counter()
-        p0 = enter_unstable_branch(svc, sw.points[0], 0.1, c["dA"], c["anchor_time"], corr)
+        p0 = enter_unstable_branch(svc, sw.points[0], 0.1, c.dA, c.anchor_time, corr)
         t_start = time.perf_counter() - t0
         t0 = time.perf_counter()
-        new, _ = trace(svc, [p0], -1, c["A1_step"], c["A1_min"], 1.0, c["dV"], c["anchor_time"], corr,
+        new, _ = trace(svc, [p0], -1, c.A1_step, c.A1_min, 1.0, c.dV, c.anchor_time, corr,
                        max_points=n_points)
         wall = time.perf_counter() - t0
         svc.close()

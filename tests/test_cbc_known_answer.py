@@ -26,7 +26,7 @@ def service(cfg, hopf_fmu, tmp_path_factory):
 @pytest.fixture(scope="module")
 def sweep(service, cfg):
     ol = cfg.openloop
-    return open_loop_sweep(service, ol["start"], ol["step"], ol["down_to"], ol["up_to"], ol["alive"], bisect=4)
+    return open_loop_sweep(service, ol.start, ol.step, ol.down_to, ol.up_to, ol.alive, bisect=4)
 
 
 def test_stable_branch_matches_shooting(sweep):
@@ -48,10 +48,10 @@ def test_sweep_brackets_the_fold(sweep):
 @pytest.fixture(scope="module")
 def unstable_points(service, cfg, sweep):
     c = cfg.continuation
-    stable = next(p for p in sweep.points if abs(p.parameter - c["start"]) < 1e-9)
-    p0 = enter_unstable_branch(service, stable, 0.1, c["dA"], c["anchor_time"])
+    stable = next(p for p in sweep.points if abs(p.parameter - c.start) < 1e-9)
+    p0 = enter_unstable_branch(service, stable, 0.1, c.dA, c.anchor_time)
     assert p0 is not None
-    new, _ = trace(service, [p0], -1, c["A1_step"], c["A1_min"], 2.0, c["dV"], c["anchor_time"], max_points=3)
+    new, _ = trace(service, [p0], -1, c.A1_step, c.A1_min, 2.0, c.dV, c.anchor_time, max_points=3)
     return [p0, *new]
 
 

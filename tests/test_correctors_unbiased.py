@@ -26,8 +26,8 @@ def stable_start(service):
 def run_up(service, stable_start, name, arclength, n, step=0.08):
     corr = make_corrector(name)
     c = service.cfg.continuation
-    p0 = enter_unstable_branch(service, stable_start, 0.1, c["dA"], c["anchor_time"], corr)
-    new, _ = trace(service, [p0], +1, step, 0.08, 1.4, c["dV"], c["anchor_time"], corr, max_points=n,
+    p0 = enter_unstable_branch(service, stable_start, 0.1, c.dA, c.anchor_time, corr)
+    new, _ = trace(service, [p0], +1, step, 0.08, 1.4, c.dV, c.anchor_time, corr, max_points=n,
                    arclength=arclength)
     return [p0, *new]
 
