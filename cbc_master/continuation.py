@@ -40,8 +40,8 @@ def _stable_point(p: float, res: EvalResult, dc: Cost) -> PointRecord:
 def _snapshot(rig, old=None):
     """FMU state of a live cycle (None without snapshot support); frees the one it replaces."""
     if old is not None:
-        rig.fmu.free_state(old)
-    return rig.fmu.get_state() if rig.supports_snapshots else None
+        rig.free(old)
+    return rig.snapshot() if rig.supports_snapshots else None
 
 
 def open_loop_sweep(service: EvaluationService, start: float, step: float, down_to: float, up_to: float,
@@ -68,7 +68,7 @@ def open_loop_sweep(service: EvaluationService, start: float, step: float, down_
     for direction, limit in ((-1, down_to), (+1, up_to)):
         if direction > 0:
             if at_start is not None:
-                rig.fmu.set_state(at_start)
+                rig.restore(at_start)
             else:
                 service.evaluate([kick])
         p = start + direction * step
@@ -87,9 +87,9 @@ def open_loop_sweep(service: EvaluationService, start: float, step: float, down_
             p += direction * step
         else:  # reached the limit with the cycle alive: the last snapshot is not needed
             if last_alive[1] is not None:
-                rig.fmu.free_state(last_alive[1])
+                rig.free(last_alive[1])
     if at_start is not None:
-        rig.fmu.free_state(at_start)
+        rig.free(at_start)
     points.sort(key=lambda q: q.parameter)
     return SweepResult(points, lost)
 
@@ -101,7 +101,7 @@ def _bisect(service, last_alive, p_gone, alive, gate, n, points, progress) -> tu
         return (p_ok, p_gone)
     for _ in range(n):
         mid = 0.5 * (p_ok + p_gone)
-        rig.fmu.set_state(state)
+        rig.restore(state)
         c0 = service.cost.copy()
         res = service.evaluate([EvalRequest(mid, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
         if res.settled and res.A1 > alive:
@@ -110,7 +110,7 @@ def _bisect(service, last_alive, p_gone, alive, gate, n, points, progress) -> tu
         else:
             p_gone = mid
         progress(f"open loop bisection: cycle alive at {p_ok:.5g}, gone at {p_gone:.5g}")
-    rig.fmu.free_state(state)
+    rig.free(state)
     return (p_ok, p_gone)
 
 

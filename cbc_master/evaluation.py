@@ -85,6 +85,7 @@ class EvalResult:
     R_mean: float = math.nan      # mean polar radius of the orbit (the harmonic target's zero problem)
     shape: list[float] = field(default_factory=list)
     restarts: int = 0             # new FMU instances this evaluation needed for a fixed parameter
+    top: float = math.nan         # mean largest angle per period (the orbit's turning point)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -108,7 +109,6 @@ class Evaluator:
         self.cache_size = cache_size
         self.anchor_sim_time = 0.0
         self.restarts = 0                       # new instances made to change a fixed parameter
-        self.last_orbit = (0.0, 0.0, 1.0)       # (A1, A0, omega) of the last settled orbit
 
     # ---- starts ---------------------------------------------------------------------------------
     def _on_orbit_values(self, A1: float, A0: float, omega: float) -> dict[str, float]:
@@ -151,11 +151,20 @@ class Evaluator:
                      + rig.cfg.kd * (d.omega * d.amplitude * math.sin(phi) - v))
             rig.step(u)
 
-    def _restart_near(self, parameter: float, A1: float, A0: float, omega: float) -> None:
+    def _restart_near(self, parameter: float, A1: float, A0: float, omega: float, top: float | None = None) -> None:
         """A new instance at ``parameter`` near the orbit (A1, A0, omega): on-orbit start values where
-        the rig names them, else the kick. The only way to change a fixed parameter."""
+        the rig names them, else the kick. The only way to change a fixed parameter.
+
+        With ``top`` (a measured orbit, running on) and a settable angle, the start is the orbit's
+        turning point (angle = top, rate = 0), which lies on the orbit whatever its shape; the circle
+        point (A0, omega A1) of a target can lie inside a nearby unstable cycle on non-circular orbits."""
         m = self.rig.cfg.on_orbit_start
-        if (m.angle or m.rate) and A1 > 0:
+        if m.angle and top is not None and math.isfinite(top):
+            vals = {m.angle: top}
+            if m.rate:
+                vals[m.rate] = 0.0
+            self.rig.cold_start(parameter, vals)
+        elif (m.angle or m.rate) and A1 > 0:
             self.rig.cold_start(parameter, self._on_orbit_values(A1, A0, omega))
         else:
             self._kick(parameter)
@@ -168,7 +177,7 @@ class Evaluator:
             rig.set_parameter(parameter)
         elif parameter != rig.value:
             rig._check_range(parameter)
-            self._restart_near(parameter, *self.last_orbit)
+            self._restart_near(parameter, *rig.orbit)
 
     def _start(self, req: EvalRequest) -> list[float]:
         """Put the rig in the request's start state; returns the target shape to start from."""
@@ -203,14 +212,14 @@ class Evaluator:
             t0 = rig.fmu.time
             _run(rig, ctl, a.duration, None, harmonics=a.harmonics)
             self.anchor_sim_time += rig.fmu.time - t0
-            cached = (rig.fmu.get_state(), list(ctl.shape))
+            cached = (rig.snapshot(), list(ctl.shape))
             self._anchors[a] = cached
             while len(self._anchors) > self.cache_size:
                 _, old = self._anchors.popitem(last=False)
-                rig.fmu.free_state(old[0])
+                rig.free(old[0])
         else:
             self._anchors.move_to_end(a)
-        rig.fmu.set_state(cached[0])
+        rig.restore(cached[0])
         if rig.tunable:
             rig.set_parameter(req.parameter)
         return list(cached[1]) if a.harmonics == req.harmonics else []
@@ -242,8 +251,10 @@ class Evaluator:
             res.restarts = self.restarts - r0
             return res
         res = _result(rig, tracker, verdict)
-        if res.settled and res.A1 > 0:
-            self.last_orbit = (res.A1, res.A0, res.omega)
+        window = verdict.window if verdict is not None else tracker.periods[-1:]
+        res.top = float(np.mean([p.top for p in window])) if window else math.nan
+        if res.settled and res.A1 > rig.cfg.openloop.alive and math.isfinite(res.top):
+            rig.orbit = (res.A1, res.A0, res.omega, res.top)
         res.shape = list(ctl.shape)
         if req.keep_series and verdict is not None:
             S = tracker.series(verdict.window[0].t0)

@@ -34,6 +34,7 @@ class PeriodStats:
     records: list[float] = field(default_factory=list)
     R_mean: float = math.nan  # mean polar radius in the (angle - A0, rate/omega) plane
     R_shape: list[float] = field(default_factory=list)  # its harmonics c_1, s_1, ... in the phase
+    top: float = math.nan     # largest angle: the orbit's turning point (rate zero) lies there
 
     @property
     def omega(self) -> float:
@@ -88,8 +89,9 @@ def analyse_period(S: np.ndarray, t0: float, t1: float, K: int = 0) -> PeriodSta
     seg = S[inside, X]
     peak = 0.5 * (max(seg.max(), x[0], x[-1]) - min(seg.min(), x[0], x[-1])) if seg.size else 0.0
     R_mean, R_shape = polar_harmonics(x[:-1], P[:-1, V], A0, 2 * math.pi / period, K)
+    top = max(seg.max(), x[0], x[-1]) if seg.size else math.nan
     return PeriodStats(t0, period, A0, A1, peak, u_rms, float(np.max(np.abs(u))), u_psi, u_rate, plant_rms,
-                       records, R_mean, R_shape)
+                       records, R_mean, R_shape, top)
 
 
 class PeriodTracker:

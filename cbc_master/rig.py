@@ -203,6 +203,19 @@ class Rig:
         #: a tunable parameter is set between steps; a fixed one needs a new instance per value
         self.tunable = f.variables[cfg.parameter].variability == "tunable"
         self.value: float | None = None  # the parameter value of the running instance
+        #: (A1, A0, omega, top) of the last orbit measured on the running instance (restarts start there)
+        self.orbit: tuple[float, float, float, float] = (0.0, 0.0, 1.0, math.nan)
+
+    # ---- snapshots: the FMU state with what the master knows about it ---------------------------
+    def snapshot(self):
+        return (self.fmu.get_state(), self.value, self.orbit)
+
+    def restore(self, snap) -> None:
+        self.fmu.set_state(snap[0])
+        self.value, self.orbit = snap[1], snap[2]
+
+    def free(self, snap) -> None:
+        self.fmu.free_state(snap[0])
 
     @property
     def supports_snapshots(self) -> bool:

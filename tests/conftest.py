@@ -34,3 +34,22 @@ def build_hopf(out: Path, with_state: bool = True) -> Path:
 def hopf_fmu(tmp_path_factory) -> Path:
     """The known-answer example plant (subcritical Hopf + fold of cycles), built once."""
     return build_hopf(tmp_path_factory.mktemp("hopf"))
+
+
+C_EXAMPLE = ROOT / "docs" / "examples" / "c_oscillator"
+
+
+@pytest.fixture(scope="session")
+def c_oscillator_fmus(tmp_path_factory) -> dict[str, Path]:
+    """The plain-C example plant, {'tunable': path, 'fixed': path}, compiled once with the system cc."""
+    import importlib.util
+    import shutil
+
+    if shutil.which("cc") is None:
+        pytest.skip("no C compiler (cc) on PATH: the C example FMU (docs/examples/c_oscillator) cannot be built")
+    spec = importlib.util.spec_from_file_location("c_oscillator_build", C_EXAMPLE / "build.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # (dataclasses look their module up while the file executes)
+    spec.loader.exec_module(mod)
+    out = tmp_path_factory.mktemp("c_oscillator")
+    return {"tunable": mod.build(out, tunable=True), "fixed": mod.build(out, tunable=False)}

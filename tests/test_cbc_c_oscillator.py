@@ -1,0 +1,62 @@
+"""The master on a plain-C plant it was not written for, traced with the shipped rig file and default
+settings: states given the FMI way (outputs with initial="exact"), bifurcation parameter tunable in one
+build and fixed in the other. Known answer: shooting (tests/c_oscillator_reference.py)."""
+import json
+
+import c_oscillator_reference as ref
+import pytest
+
+from cbc_master.fmu import PlantFMU
+from cbc_master.rig import RigConfig, check_rig
+from cbc_master.run import run_trace
+
+from conftest import C_EXAMPLE
+
+RIG = C_EXAMPLE / "c_oscillator.rig.toml"
+TOL = 0.005  # the issue's acceptance: branches and fold within 0.5 % of shooting
+
+
+@pytest.fixture(scope="module", params=["tunable", "fixed"])
+def traced(request, c_oscillator_fmus, tmp_path_factory):
+    fmu = c_oscillator_fmus[request.param]
+    cfg = RigConfig.from_toml(RIG)
+    assert check_rig(cfg, PlantFMU(fmu)) == []
+    out = tmp_path_factory.mktemp(f"cosc-{request.param}")
+    run_trace(cfg, fmu, out, progress=lambda m: None)
+    return request.param, json.loads((out / "branch.json").read_text())
+
+
+def test_the_parameter_path_is_the_one_the_fmu_allows(traced):
+    kind, doc = traced
+    meta = doc["meta"]
+    assert meta["corrector"] == "secant"  # the default: unbiased
+    assert meta["parameter_path"].startswith(kind)
+    assert (meta["restarts"] > 0) == (kind == "fixed")
+
+
+def test_stable_branch_matches_shooting(traced):
+    _, doc = traced
+    stable = [p for p in doc["points"] if p["branch"] == "stable-openloop"]
+    assert len(stable) >= 10
+    for p in stable:
+        A1, omega = ref.cycle(p["parameter"], "stable")
+        assert p["A1"] == pytest.approx(A1, rel=TOL)
+        assert p["omega"] == pytest.approx(omega, rel=TOL)
+
+
+def test_unstable_branch_and_fold_match_shooting(traced):
+    _, doc = traced
+    cbc = sorted((p for p in doc["points"] if p["branch"] == "cbc"), key=lambda p: p["seq"])
+    i_fold = min(range(len(cbc)), key=lambda i: cbc[i]["parameter"])
+    unstable = cbc[: i_fold]  # from the Hopf end up to (not including) the fold point
+    assert len(unstable) >= 8 and min(p["A1"] for p in unstable) < 0.2 * ref.fold()[1]
+    for p in unstable:
+        assert p["A1"] == pytest.approx(ref.cycle(p["parameter"], "unstable")[0], rel=TOL)
+    assert any(p["stability"] == "unstable" for p in unstable)
+    eps_fold, A_fold = ref.fold()
+    assert cbc[i_fold]["parameter"] == pytest.approx(eps_fold, rel=TOL)
+    assert cbc[i_fold]["A1"] == pytest.approx(A_fold, rel=0.05)  # flat in A1 at a fold: a loose check
+    for p in cbc[i_fold + 1:]:  # past the fold: the stable branch
+        assert p["A1"] == pytest.approx(ref.cycle(p["parameter"], "stable")[0], rel=TOL)
+    (alive, gone), = doc["meta"]["fold_bracket_open_loop"]
+    assert gone < eps_fold < alive and alive - gone <= TOL * abs(eps_fold) * 2
