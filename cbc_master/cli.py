@@ -9,6 +9,8 @@ from pathlib import Path
 from .fmu import PlantFMU
 from .rig import RigConfig, RigError, check_rig
 from .rig_file import CORRECTOR_HELP
+from .fmu import FMUStepError
+from .journal import JournalError
 from .run import TraceFailed
 
 
@@ -43,7 +45,8 @@ def _trace(args) -> int:
 
     cfg = RigConfig.from_toml(args.rig)
     corrector = make_corrector(args.corrector) if args.corrector else None
-    meta = run_trace(cfg, _fmu_path(args, cfg), args.out, resume=args.resume, workers=args.workers,
+    meta = run_trace(cfg, _fmu_path(args, cfg), args.out, resume=args.resume, overwrite=args.overwrite,
+                     workers=args.workers,
                      scheduler=args.scheduler, corrector=corrector)
     print(f"{meta['evaluations']} plant evaluations, {meta['sim_time']:.0f} s simulated, "
           f"{meta['wall_time']:.0f} s wall; results in {args.out}")
@@ -53,7 +56,8 @@ def _trace(args) -> int:
 def _reproduce(args) -> int:
     from .study import reproduce
 
-    n = reproduce(args.rig, args.out, quick=args.quick, resume=args.resume, workers=args.workers)
+    n = reproduce(args.rig, args.out, quick=args.quick, resume=args.resume, overwrite=args.overwrite,
+                  workers=args.workers)
     print(f"study done in {n['wall_time']:.0f} s; report: {args.out}/report.md")
     return 0
 
@@ -67,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--rig", required=True, help="rig file (TOML)")
     t.add_argument("--out", required=True, help="output folder")
     t.add_argument("--resume", action="store_true", help="continue a killed run from its journal")
+    t.add_argument("--overwrite", action="store_true", help="discard the journal and branch files in --out")
     t.add_argument("--workers", type=int, default=1, help="worker processes for mesh evaluations")
     t.add_argument("--scheduler", help="Dask distributed scheduler address (instead of local workers)")
     t.add_argument("--corrector", choices=list(CORRECTOR_HELP), metavar="NAME",
@@ -77,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--out", default="results", help="output folder (default: results)")
     r.add_argument("--quick", action="store_true", help="coarse version for CI (the rig's [study.quick])")
     r.add_argument("--resume", action="store_true", help="continue an interrupted study")
+    r.add_argument("--overwrite", action="store_true", help="discard the study in --out and run it anew")
     r.add_argument("--workers", type=int, default=2)
     c = sub.add_parser("check", help="check a rig file against an FMU and exit")
     c.add_argument("--fmu")
@@ -87,9 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     except RigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except TraceFailed as e:
+    except (TraceFailed, FMUStepError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
+    except JournalError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 4
 
 
 if __name__ == "__main__":

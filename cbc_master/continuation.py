@@ -30,6 +30,7 @@ def _quiet(msg: str) -> None:
 class SweepResult:
     points: list[PointRecord]
     lost_between: list[tuple[float, float]] = field(default_factory=list)  # (alive, gone) parameter pairs
+    failure: str | None = None  # why there is no stable orbit at all (the kick's own evaluation)
 
 
 def _stable_point(p: float, res: EvalResult, dc: Cost) -> PointRecord:
@@ -60,8 +61,10 @@ def open_loop_sweep(service: EvaluationService, start: float, step: float, down_
     points: list[PointRecord] = []
     lost = []
     if not (res.settled and res.A1 > alive):
-        progress(f"open loop {cfg.parameter}={start:.4g}: no stable cycle from the kick (A1={res.A1:.3g})")
-        return SweepResult(points, lost)
+        why = (f"no stable cycle at {cfg.parameter}={start:.6g} from the kick: A1={res.A1:.3g} "
+               f"(alive above {alive:g}), settled={res.settled}" + (f"; {res.error}" if res.error else ""))
+        progress(f"open loop: {why}")
+        return SweepResult(points, lost, failure=why)
     points.append(_stable_point(start, res, service.cost - c0))
     progress(f"open loop {cfg.parameter}={start:.4g}: A1={res.A1:.5g} peak={res.peak:.5g} omega={res.omega:.4g}")
     at_start = _snapshot(rig)

@@ -209,9 +209,9 @@ class Evaluator:
             else:
                 self._restart_near(a.parameter, a.A1, a.A0, a.omega)
             ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, a.A1, a.A0, a.omega, shape=[0.0] * (2 * a.harmonics))
-            t0 = rig.fmu.time
+            t0 = rig.sim_time
             _run(rig, ctl, a.duration, None, harmonics=a.harmonics)
-            self.anchor_sim_time += rig.fmu.time - t0
+            self.anchor_sim_time += rig.sim_time - t0
             cached = (rig.snapshot(), list(ctl.shape))
             self._anchors[a] = cached
             while len(self._anchors) > self.cache_size:
@@ -228,12 +228,10 @@ class Evaluator:
     def evaluate(self, req: EvalRequest) -> EvalResult:
         rig = self.rig
         w0 = time.perf_counter()
-        sim0 = self.anchor_sim_time
+        sim0 = rig.sim_time - self.anchor_sim_time  # anchors are counted by the service, once each
         r0 = self.restarts
-        t_start = 0.0
         try:
             shape = self._start(req)
-            t_start = rig.fmu.time
             if len(shape) != 2 * req.harmonics:  # cold starts and anchors of another target start circular
                 shape = [0.0] * (2 * req.harmonics)
             ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, req.A1, req.A0, req.omega, enabled=req.control,
@@ -244,7 +242,7 @@ class Evaluator:
                 gate = gate.model_copy(update=dict(window=int(w), tol_amplitude=tol_a, tol_omega=tol_w, max_time=tmax))
             tracker, verdict = _run(rig, ctl, gate.max_time, gate, harmonics=req.harmonics)
         except (FMUStepError, ValueError) as e:
-            sim = rig.fmu.time - t_start + self.anchor_sim_time - sim0
+            sim = rig.sim_time - self.anchor_sim_time - sim0
             rig.close()
             self._anchors.clear()
             res = EvalResult.failed(str(e), sim, time.perf_counter() - w0)
@@ -268,7 +266,7 @@ class Evaluator:
                 res.release_times = [p.t0 for p in tr.periods]
             except FMUStepError as e:
                 res.error = f"release probe: {e}"
-        res.sim_time = rig.fmu.time - t_start + self.anchor_sim_time - sim0
+        res.sim_time = rig.sim_time - self.anchor_sim_time - sim0
         res.wall_time = time.perf_counter() - w0
         res.restarts = self.restarts - r0
         return res

@@ -7,8 +7,10 @@ one row, so the CSV is self-explanatory and the JSON round-trips.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
+import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -123,16 +125,26 @@ def write_branch(points: list[PointRecord], out_dir: str | Path, stem: str = "br
     cols = list(rows[0]) if rows else []
     for r in rows:
         cols += [k for k in r if k not in cols]
-    csv_path = out_dir / f"{stem}.csv"
-    with open(csv_path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        for r in rows:
-            w.writerow(r)
-    json_path = out_dir / f"{stem}.json"
+    text = io.StringIO()
+    w = csv.DictWriter(text, fieldnames=cols)
+    w.writeheader()
+    for r in rows:
+        w.writerow(r)
+    csv_path = write_atomic(out_dir / f"{stem}.csv", text.getvalue())
     doc = {"meta": meta or {}, "points": [asdict(p) for p in points]}
-    json_path.write_text(json.dumps(doc, indent=1, default=float, allow_nan=True))
+    json_path = write_atomic(out_dir / f"{stem}.json", json.dumps(doc, indent=1, default=float, allow_nan=True))
     return csv_path, json_path
+
+
+def write_atomic(path: Path, text: str) -> Path:
+    """Write via a temporary file and a rename: a reader (or a kill) never sees half a file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", newline="", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
 
 
 def read_branch(path: str | Path) -> tuple[dict, list[PointRecord]]:

@@ -200,6 +200,7 @@ class Rig:
         self._rec_other = [i for i, t in enumerate(types) if t != "Real"]
         self.vr_torque = [f.vr(n) for n in self.torque_names]
         self.active = False
+        self.sim_time = 0.0  # simulated seconds of every step this rig made (cost accounting)
         #: a tunable parameter is set between steps; a fixed one needs a new instance per value
         self.tunable = f.variables[cfg.parameter].variability == "tunable"
         self.value: float | None = None  # the parameter value of the running instance
@@ -251,8 +252,10 @@ class Rig:
         return psi, om
 
     def step(self, torque: float, dt: float | None = None) -> None:
+        dt = self.cfg.dt if dt is None else dt
         self.fmu.set_reals(self.vr_in, [torque])
-        self.fmu.do_step(self.cfg.dt if dt is None else dt)
+        self.fmu.do_step(dt)
+        self.sim_time += dt
 
     def record(self) -> list[float]:
         """Values of the record outputs (Booleans as 0/1)."""

@@ -5,6 +5,7 @@ be called from Python with the same effect (tests do).
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import sys
 import time
@@ -30,50 +31,105 @@ def stderr_progress(msg: str) -> None:
 
 
 def run_sweep(service: EvaluationService, journal: Journal, progress: Callable[[str], None]):
-    """Open-loop sweep, taken from the journal when a finished one is there."""
+    """Open-loop sweep, taken from the journal (with its cost) when a finished one is there."""
     done = journal.find("sweep")
-    if done is not None:
+    if done is not None and isinstance(done.get("points"), list):
         progress("open-loop sweep: taken from the journal")
-        return [PointRecord(**p) for p in done["points"]], [tuple(x) for x in done["lost"]]
+        cost = done.get("cost", {})
+        service.cost.evaluations += int(cost.get("evaluations", 0))
+        service.cost.sim_time += float(cost.get("sim_time", 0.0))
+        service.cost.restarts += int(cost.get("restarts", 0))
+        return ([PointRecord(**p) for p in done["points"]], [tuple(x) for x in done["lost"]],
+                done.get("failure"))
     ol = service.cfg.openloop
+    c0 = service.cost.copy()
     sw = open_loop_sweep(service, ol.start, ol.step, ol.down_to, ol.up_to, ol.alive, ol.bisect, progress=progress)
-    journal.append({"kind": "sweep", "points": [asdict(p) for p in sw.points], "lost": sw.lost_between})
-    return sw.points, sw.lost_between
+    dc = service.cost - c0
+    journal.append({"kind": "sweep", "points": [asdict(p) for p in sw.points], "lost": sw.lost_between,
+                    "cost": {"evaluations": dc.evaluations, "sim_time": dc.sim_time, "restarts": dc.restarts},
+                    "failure": sw.failure})
+    return sw.points, sw.lost_between, sw.failure
+
+
+def fmu_fingerprint(fmu: str | Path) -> dict:
+    """What identifies a plant FMU: its GUID and the hash of the file."""
+    from fmpy import read_model_description
+
+    data = Path(fmu).read_bytes()
+    return {"guid": read_model_description(str(fmu)).guid, "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def _check_resume(first: dict, expected: dict, out: Path) -> None:
+    """Refuse to resume a journal made with another rig, FMU or corrector, naming the difference."""
+    names = {"rig": "rig settings (by content)", "fmu": "plant FMU (GUID and file hash)", "corrector": "corrector"}
+    diff = [f"{names[k]}: journal {first.get(k)!r}, now {v!r}" for k, v in expected.items() if first.get(k) != v]
+    if diff:
+        raise RigError([f"--resume into {out}: the journal was made with other settings; "
+                        "resume with the same ones, or start anew with --overwrite", *diff])
 
 
 def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = False, workers: int = 1,
               scheduler: str | None = None, corrector: Corrector | None = None,
-              progress: Callable[[str], None] = stderr_progress, max_points: int | None = None) -> dict:
-    """Trace the stable and unstable branches of the rig's plant; write branch.csv/json and a plot."""
+              progress: Callable[[str], None] = stderr_progress, max_points: int | None = None,
+              overwrite: bool = False) -> dict:
+    """Trace the stable and unstable branches of the rig's plant; write branch.csv/json and a plot.
+
+    A folder that holds a journal is continued only with ``resume`` (same rig, FMU and corrector) and
+    discarded only with ``overwrite``; anything else is refused before work starts."""
     out = Path(out)
+    if resume and overwrite:
+        raise RigError(["--resume and --overwrite exclude each other"])
+    if out.exists() and not out.is_dir():
+        raise RigError([f"--out {out}: is a file, expected a folder"])
     out.mkdir(parents=True, exist_ok=True)
-    journal = Journal(out / "journal.jsonl", resume=resume)
-    rig_id = cfg.fingerprint()
-    first = journal.find("meta")
-    if first is None:
-        journal.append({"kind": "meta", "rig": rig_id, "fmu": str(fmu)})
-    elif first["rig"] != rig_id:
-        journal.close()
-        raise RigError([f"--resume: the rig settings differ from those of the journal in {out} "
-                        "(resume with the same rig file, or start a new run)"])
-    service = EvaluationService(cfg, fmu, journal, workers=workers, scheduler=scheduler)
     if corrector is None:
         from .correctors import make_corrector
 
         corrector = make_corrector(cfg.continuation.corrector)
+    journal = Journal(out / "journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"))
+    expected = {"rig": cfg.fingerprint(), "fmu": fmu_fingerprint(fmu), "corrector": corrector.name}
+    for problem in journal.problems:
+        progress(f"journal: {problem}")
+    first = journal.find("meta")
+    try:
+        if first is None:
+            if journal.entries:
+                raise RigError([f"--resume into {out}: the journal has no meta line, so what it holds cannot be "
+                                "checked; start anew with --overwrite"])
+            if overwrite:
+                for old in out.glob("branch.*"):
+                    old.unlink()
+            journal.append({"kind": "meta", **expected, "fmu_path": str(fmu)})
+        else:
+            _check_resume(first, expected, out)
+        service = EvaluationService(cfg, fmu, journal, workers=workers, scheduler=scheduler)
+    except BaseException:
+        journal.close()
+        raise
     c = cfg.continuation
     t0 = time.perf_counter()
     path = ("tunable: set between steps of one instance" if service.rig.tunable else
             "fixed: a new FMU instance at each parameter value, started near the orbit")
     progress(f"parameter {cfg.parameter} is {path}")
+    points: list[PointRecord] = []
+    lost: list = []
+    reasons: dict[str, str] = {}
+
+    def meta(status: str, error: str | None = None) -> dict:
+        return {"status": status, "error": error, "parameter": cfg.parameter, "rig": cfg.source, "fmu": str(fmu),
+                "corrector": corrector.name, "fold_bracket_open_loop": lost, "stop_reasons": reasons,
+                "parameter_path": path, "restarts": service.cost.restarts,
+                "evaluations": service.cost.evaluations, "sim_time": service.cost.sim_time,
+                "replayed": service.cost.replayed, "journal_problems": journal.problems,
+                "wall_time": time.perf_counter() - t0}
+
     try:
-        stable, lost = run_sweep(service, journal, progress)
+        stable, lost, failure = run_sweep(service, journal, progress)
         if not stable:
-            raise TraceFailed(f"no stable cycle at {cfg.parameter}={cfg.openloop.start} from the kick: nothing to "
-                              "continue from (make the [kick] larger, or move [openloop] start)")
+            raise TraceFailed(f"{failure or 'the open-loop sweep found no stable orbit'}: nothing to continue from "
+                              "(make the [kick] larger, or move [openloop] start)")
         start = next((p for p in stable if abs(p.parameter - c.start) < 1e-9 * max(1.0, abs(c.start))), None)
         points = list(stable)
-        reasons = {}
         if start is None:
             reasons["start"] = f"no stable orbit at {cfg.parameter}={c.start} to start from"
         else:
@@ -97,19 +153,23 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                     points += new
                     reasons[name] = why
                     progress(f"trace {name}: {why}")
-        meta = {"parameter": cfg.parameter, "rig": cfg.source, "fmu": str(fmu), "corrector": corrector.name,
-                "fold_bracket_open_loop": lost, "stop_reasons": reasons,
-                "parameter_path": path, "restarts": service.cost.restarts,
-                "evaluations": service.cost.evaluations, "sim_time": service.cost.sim_time,
-                "wall_time": time.perf_counter() - t0}
+        if "start" in reasons:
+            raise TraceFailed(f"the unstable branch could not be entered: {reasons['start']} "
+                              f"(the stable branch is in {out / 'branch.json'})")
+        done = meta("ok")
         if not service.rig.tunable:
             progress(f"fixed parameter: {service.cost.restarts} new FMU instances")
-        write_branch(points, out, "branch", meta)
+        write_branch(points, out, "branch", done)
         plot = cfg.continuation.plot
         bifurcation_plot(points, out / "bifurcation.png", cfg.parameter, plot.scale, plot.unit,
                          marks={"fold (open loop)": lost[0][0] if lost else math.nan})
         progress(f"wrote {out / 'branch.csv'}, {out / 'branch.json'}, {out / 'bifurcation.png'}")
-        return meta
+        return done
+    except Exception as e:
+        error = f"{type(e).__name__}: {e}"
+        write_branch(points, out, "branch", meta("failed", error))
+        progress(f"trace failed: {error}; what was finished is in {out / 'branch.json'} and the journal")
+        raise
     finally:
         service.close()
         journal.close()

@@ -7,10 +7,13 @@ FMU instance, created on first use.
 """
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
+import os
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from .evaluation import EvalRequest, EvalResult, Evaluator
@@ -27,6 +30,18 @@ def _evaluator(cfg: RigConfig, fmu_path: str, unzip_dir: str | None) -> Evaluato
         ev = Evaluator(Rig(cfg, fmu_path, unzip_dir, instance_name=f"worker{len(_WORKER)}"))
         _WORKER[key] = ev
     return ev
+
+
+def _watch_parent(parent: int) -> None:
+    """Workers die with their parent: a kill -9 of the master must not leave them running."""
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watchdog").start()
 
 
 def _evaluate_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, req: EvalRequest) -> dict:
@@ -59,6 +74,7 @@ class EvaluationService:
         self.fmu_path = str(fmu_path)
         self.journal = journal
         self.cost = Cost()
+        self._anchors_seen: set = set()
         self.on_result = None  # progress callback(request, result)
         if unzip_dir is None:
             from .fmu import extract_cached
@@ -78,7 +94,8 @@ class EvaluationService:
             if not self._local.rig.supports_snapshots:
                 raise RuntimeError("parallel evaluation needs an FMU with state snapshots (canGetAndSetFMUstate); "
                                    "without them evaluations run on from each other and depend on their order")
-            self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_watch_parent,
+                                             initargs=(os.getpid(),))
 
     @property
     def rig(self) -> Rig:
@@ -91,7 +108,7 @@ class EvaluationService:
         for i, r in enumerate(requests):
             hit = self.journal.evals.get(r.key()) if self.journal and r.start != "continue" else None
             if hit is not None:
-                out[i] = self._count(EvalResult.from_dict(hit))
+                out[i] = self._count(r, EvalResult.from_dict(hit))
                 self.cost.replayed += 1
             else:
                 todo.append(i)
@@ -121,16 +138,24 @@ class EvaluationService:
         self.cost.wall_time += time.perf_counter() - w0
         return out  # type: ignore[return-value]
 
-    def _count(self, r: EvalResult) -> EvalResult:
+    def _count(self, req: EvalRequest, r: EvalResult) -> EvalResult:
+        """Count an evaluation (computed or replayed). Its warm-start anchor run is counted once, the
+        first time a request names it, whichever process computed it: so serial, parallel and resumed
+        runs report the same totals."""
         self.cost.evaluations += 1
         self.cost.sim_time += r.sim_time
+        if req.anchor is not None:
+            a = req.anchor if self.rig.tunable else replace(req.anchor, parameter=req.parameter)
+            if a not in self._anchors_seen:
+                self._anchors_seen.add(a)
+                self.cost.sim_time += math.ceil(a.duration / self.cfg.dt - 1e-9) * self.cfg.dt
         self.cost.restarts += r.restarts
         return r
 
     def _finish(self, req: EvalRequest, res: dict, out: list, i: int) -> None:
         if self.journal and req.start != "continue":
             self.journal.append({"kind": "eval", "key": req.key(), "request": asdict(req), "result": res})
-        r = out[i] = self._count(EvalResult.from_dict(res))
+        r = out[i] = self._count(req, EvalResult.from_dict(res))
         if self.on_result:
             self.on_result(req, r)
 

@@ -117,6 +117,7 @@ def _interp(points: list[PointRecord], parameter: float, attr: str) -> float:
 
 
 def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume: bool = False, workers: int = 2,
+              overwrite: bool = False,
               progress: Callable[[str], None] = stderr_progress) -> dict:
     t_start = time.perf_counter()
     cfg = RigConfig.from_toml(rig_path)
@@ -131,11 +132,13 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     lin = linear_boundary(cfg)
     progress(f"linear boundary: {cfg.parameter}_cr = {lin['V_cr']:.6g}, omega = {lin['omega']:.5g} rad/s")
     work = out / "run"
-    meta = run_trace(cfg, fmu, work, resume=resume, workers=workers, progress=progress)
+    if resume and overwrite:
+        raise RigError(["--resume and --overwrite exclude each other"])
+    meta = run_trace(cfg, fmu, work, resume=resume, overwrite=overwrite, workers=workers, progress=progress)
     _, points = read_branch(work / "branch.json")
 
     # ---- separatrix cross-check and orbits, on the local rig --------------------------------------
-    journal = Journal(out / "study-journal.jsonl")
+    journal = Journal(out / "study-journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"))
     service = EvaluationService(cfg, fmu, journal)
     stable = [p for p in points if p.branch == "stable-openloop"]
     unstable = _unstable_side(points)

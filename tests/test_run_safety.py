@@ -1,0 +1,206 @@
+"""Runs that never lie and never lose work: named failures, a journal that is never destroyed
+implicitly, one run per folder, resume that checks what it resumes, costs that survive a resume,
+workers that die with their parent, and kill -9 at random moments."""
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from cbc_master.journal import Journal, JournalError
+from cbc_master.rig import RigConfig, RigError
+from cbc_master.run import TraceFailed, run_trace
+
+from conftest import build_hopf
+from test_cbc_master import branch_numbers, small_rig
+
+
+def cli(*args, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cbc_master.cli", *map(str, args)], capture_output=True,
+                          text=True, **kw)
+
+
+def totals(out: Path) -> tuple:
+    m = json.loads((out / "branch.json").read_text())["meta"]
+    return m["status"], m["evaluations"], round(m["sim_time"], 6), m["restarts"]
+
+
+@pytest.fixture(scope="module")
+def ref(hopf_fmu, tmp_path_factory):
+    """An uninterrupted run of the small rig (the reference every other run must equal)."""
+    tmp = tmp_path_factory.mktemp("ref")
+    rig = small_rig(tmp, hopf_fmu)
+    t0 = time.perf_counter()
+    run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp / "ref", progress=lambda m: None)
+    return rig, tmp / "ref", time.perf_counter() - t0
+
+
+def test_a_new_run_refuses_a_folder_with_a_journal_and_keeps_it(ref):
+    rig, out, _ = ref
+    before = (out / "journal.jsonl").read_bytes()
+    r = cli("trace", "--rig", rig, "--out", out)
+    assert r.returncode == 4 and "--resume" in r.stderr and "--overwrite" in r.stderr
+    assert (out / "journal.jsonl").read_bytes() == before
+
+
+def test_overwrite_discards_the_journal_and_the_old_branch_files(ref, tmp_path):
+    rig, out, _ = ref
+    work = tmp_path / "w"
+    shutil.copytree(out, work)
+    (work / "branch.csv").write_text("stale")
+    run_trace(RigConfig.from_toml(rig), RigConfig.from_toml(rig).fmu, work, overwrite=True, progress=lambda m: None)
+    assert branch_numbers(work) == branch_numbers(out)
+    assert (work / "branch.csv").read_text() != "stale"
+
+
+def test_two_runs_into_one_folder_the_second_refuses_at_once(ref, tmp_path):
+    rig, out, _ = ref
+    work = tmp_path / "busy"
+    first = subprocess.Popen([sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(rig), "--out", str(work)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (work / "journal.jsonl").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    t0 = time.perf_counter()
+    second = cli("trace", "--rig", rig, "--out", work, "--resume")
+    assert second.returncode == 4 and "in use by another run" in second.stderr
+    assert time.perf_counter() - t0 < 15  # refused before any work
+    assert first.wait(timeout=300) == 0
+    assert branch_numbers(work) == branch_numbers(out) and totals(work) == totals(out)
+
+
+def test_corrupt_lines_cost_only_themselves(ref, tmp_path):
+    rig, out, _ = ref
+    work = tmp_path / "corrupt"
+    shutil.copytree(out, work)
+    path = work / "journal.jsonl"
+    lines = path.read_text().splitlines()
+    evals = [i for i, x in enumerate(lines) if '"kind": "eval"' in x]
+    k = evals[len(evals) // 2]
+    lines[k] = lines[k][: len(lines[k]) // 2]                       # cut in the middle of the file
+    lines[evals[1]] = json.dumps({"kind": "eval", "key": 3})        # valid JSON of the wrong shape
+    path.write_text("\n" + "\n".join(lines) + "\n")                 # and a blank first line
+    n0 = sum('"kind": "eval"' in x for x in path.read_text().splitlines())
+    msgs = []
+    run_trace(RigConfig.from_toml(rig), RigConfig.from_toml(rig).fmu, work, resume=True, progress=msgs.append)
+    assert any(f"line {k + 2}: not JSON" in m for m in msgs), msgs
+    assert any(f"line {evals[1] + 2}: an 'eval' entry" in m for m in msgs), msgs
+    n1 = sum('"kind": "eval"' in x for x in path.read_text().splitlines())
+    assert n1 - n0 == 2                                             # exactly the two damaged ones recomputed
+    assert branch_numbers(work) == branch_numbers(out) and totals(work) == totals(out)
+
+
+def test_resume_checks_the_fmu_and_the_rig_by_content(ref, tmp_path):
+    rig, out, _ = ref
+    other = build_hopf(tmp_path / "other", with_state=False)       # another build: another file
+    r = cli("trace", "--rig", rig, "--out", out, "--resume", "--fmu", other)
+    assert r.returncode == 2 and "plant FMU (GUID and file hash)" in r.stderr
+    changed = tmp_path / "changed.toml"
+    changed.write_text(Path(rig).read_text().replace("A1_step = 0.08", "A1_step = 0.07"))
+    r = cli("trace", "--rig", changed, "--out", out, "--resume")
+    assert r.returncode == 2 and "rig settings (by content)" in r.stderr
+    # the same settings by another path spelling, or an identical copy, resume (nothing to do)
+    same = tmp_path / "copy.toml"
+    same.write_text(Path(rig).read_text())
+    work = tmp_path / "again"
+    shutil.copytree(out, work)
+    for spelling in (same, Path(os.path.relpath(rig, tmp_path))):
+        r = cli("trace", "--rig", spelling, "--out", work, "--resume", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    assert branch_numbers(work) == branch_numbers(out) and totals(work) == totals(out)
+
+
+def test_a_run_with_nothing_to_report_fails_with_the_reason(hopf_fmu, tmp_path):
+    text = small_rig(tmp_path, hopf_fmu).read_text().replace("start = { x = 2.0 }", "start = { x = 0.01 }")
+    rig = tmp_path / "weak.toml"
+    rig.write_text(text)
+    r = cli("trace", "--rig", rig, "--out", tmp_path / "o")
+    assert r.returncode == 3 and "no stable cycle" in r.stderr and "kick" in r.stderr
+    meta = json.loads((tmp_path / "o" / "branch.json").read_text())["meta"]
+    assert meta["status"] == "failed" and "no stable cycle" in meta["error"]
+    with pytest.raises(TraceFailed):
+        run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o2", progress=lambda m: None)
+
+
+def test_bad_paths_are_named_errors(ref, tmp_path):
+    rig, _, _ = ref
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "bad.toml").write_text("[signals\n")
+    (tmp_path / "notzip.fmu").write_text("x")
+    cases = [(["check", "--rig", tmp_path / "missing.toml"], "not found"),
+             (["check", "--rig", tmp_path / "bad.toml"], "not valid TOML"),
+             (["check", "--rig", rig, "--fmu", tmp_path / "missing.fmu"], "not found"),
+             (["check", "--rig", rig, "--fmu", tmp_path], "is a folder"),
+             (["check", "--rig", rig, "--fmu", tmp_path / "notzip.fmu"], "not a zip"),
+             (["trace", "--rig", rig, "--out", tmp_path / "file"], "is a file")]
+    for args, words in cases:
+        r = cli(*args)
+        assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+
+
+def test_workers_die_with_their_parent(ref, tmp_path):
+    rig, _, _ = ref
+    p = subprocess.Popen([sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(rig), "--out",
+                          str(tmp_path / "w"), "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children() -> list[int]:
+        out = []
+        for d in Path("/proc").iterdir():
+            try:
+                if d.name.isdigit() and int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == p.pid:
+                    out.append(int(d.name))
+            except (OSError, ValueError, IndexError):
+                pass
+        return out
+
+    deadline = time.time() + 60
+    while len(children()) < 2 and time.time() < deadline:
+        time.sleep(0.1)
+    kids = children()
+    assert len(kids) >= 2
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    deadline = time.time() + 10
+    while any(Path(f"/proc/{k}").exists() and "Z" not in Path(f"/proc/{k}/stat").read_text().split()[2]
+              for k in kids) and time.time() < deadline:
+        time.sleep(0.2)
+    alive = [k for k in kids if Path(f"/proc/{k}").exists()
+             and Path(f"/proc/{k}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+    assert alive == []
+
+
+def test_kill_at_random_moments_then_resume_equals_the_uninterrupted_run(ref, tmp_path):
+    """Fault injection: kill -9 at 10 seeded random moments; every resume ends on the reference branch,
+    costs included, and no finished journal line is lost."""
+    rig, out, t_ref = ref
+    rng = random.Random(20261215)
+    cmd = [sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(rig)]
+    for i in range(10):
+        work = tmp_path / f"k{i}"
+        proc = subprocess.Popen(cmd + ["--out", str(work)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(rng.uniform(1.0, 1.0 + t_ref))  # imports take about a second
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        journal = work / "journal.jsonl"
+        kept = [x for x in journal.read_text().splitlines(keepends=True) if x.endswith("\n")] \
+            if journal.exists() else []
+        r = subprocess.run(cmd + ["--out", str(work), "--resume"], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        after = journal.read_text().splitlines(keepends=True)
+        assert after[: len(kept)] == kept  # every complete line survived
+        assert branch_numbers(work) == branch_numbers(out) and totals(work) == totals(out)
+
+
+def test_journal_lock_is_released_on_close(tmp_path):
+    j = Journal(tmp_path / "j.jsonl")
+    with pytest.raises(JournalError, match="in use"):
+        Journal(tmp_path / "j.jsonl", "resume")
+    j.close()
+    Journal(tmp_path / "j.jsonl", "resume").close()
