@@ -261,7 +261,8 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
         dc = service.cost - c0
         pt = _point(cert, corrector.name, p_new, A1t, dc, sol.note)
         progress(f"CBC point {service.cfg.parameter}={pt.parameter:.5g} A1_target={A1t:.5g} A1={pt.A1:.5g} "
-                 f"{pt.stability} ({dc.evaluations} evaluations, {dc.sim_time:.0f} s simulated)")
+                 f"{pt.stability} ({dc.evaluations} evaluations, {dc.sim_time:.0f} s simulated)"
+                 + (f"; {sol.note}" if "fallback" in sol.note else ""))
         if len(pts) >= 2 and (pt.parameter - pts[-1].parameter) * (pts[-1].parameter - pts[-2].parameter) < 0:
             progress(f"the parameter turned: fold near {service.cfg.parameter}={pts[-1].parameter:.5g}")
             after_fold = max(after_fold, 1)

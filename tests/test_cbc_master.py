@@ -79,7 +79,7 @@ def test_shipped_tyre_rig_fits_the_tyre_fmu(tyre_fmu):
 # ---- failures ---------------------------------------------------------------------------------
 def test_step_failure_ends_the_evaluation_with_a_message_and_keeps_the_journal(hopf_fmu, tmp_path):
     doc = tomllib.loads((EXAMPLE / "hopf_oscillator.rig.toml").read_text())
-    doc["kick"] = {"start": {"x0": 1e6}}  # the cubic stiffness makes this explode within one step
+    doc["kick"] = {"start": {"x": 1e6}}  # the cubic stiffness makes this explode within one step
     cfg = RigConfig.from_dict(doc)
     journal = Journal(tmp_path / "journal.jsonl")
     service = EvaluationService(cfg, hopf_fmu, journal)

@@ -116,10 +116,29 @@ def test_variable_steps_match_constant_steps_within_integration_error():
 @pytest.mark.parametrize("name, value", [("V", 0.0), ("V", -1.0), ("a", 0.0), ("k", -1.0), ("sigma", 0.0),
                                          ("J_A", 0.0), ("F_z", -600.0), ("mu", 0.0), ("mu_0", 0.5),
                                          ("b", -0.1), ("b_t", -1.0), ("V", float("nan")),
-                                         ("l", float("inf")), ("damping", "viscous")])
+                                         ("l", float("inf")), ("damping", "viscous"), ("V", 30.5),
+                                         ("split_rear", "no"), ("split_rear", 1), ("n_patch", True),
+                                         ("n_patch", 7), ("n_patch", 2001), ("n_patch", 60.0), ("a", "0.05")])
 def test_bad_parameters_name_the_parameter(name, value):
     with pytest.raises(ParameterError, match=name):
         TyreParameters(**{name: value})
+
+
+@pytest.mark.parametrize("args, option", [
+    (["simulate", "--V", "1e6", "--T", "1", "--out", "x.csv"], "--V"),
+    (["simulate", "--V", "1.5", "--T", "inf", "--out", "x.csv"], "--T"),
+    (["simulate", "--V", "1.5", "--T", "1e12", "--out", "x.csv"], "--T"),
+    (["simulate", "--V", "1.5", "--T", "1", "--dt", "1e-300", "--out", "x.csv"], "--dt"),
+    (["simulate", "--V", "1.5", "--T", "1", "--out", "missing/x.csv"], "--out"),
+    (["critical-speed", "--V-min", "0"], "--V-min"),
+    (["critical-speed", "--V-min", "3", "--V-max", "1"], "--V-max")])
+def test_cli_options_are_checked_before_any_work(args, option, tmp_path, monkeypatch, capsys):
+    from tyre_caster.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    assert f"option {option}=" in capsys.readouterr().err
+    assert not (tmp_path / "x.csv").exists()
 
 
 def test_bad_step_and_input_are_rejected():

@@ -90,12 +90,10 @@ def test_start_values_follow_the_fmi_table(hopf_fmu):
     assert settable_before_initialisation(v["x"])       # output, initial exact (the example's states)
     assert settable_before_initialisation(v["u"])       # input
     assert settable_before_initialisation(v["mu"])      # tunable parameter (default initial exact)
-    doc = tomllib.loads((EXAMPLE / "hopf_oscillator.rig.toml").read_text())
-    doc["fmu"]["path"] = str(hopf_fmu)
-    doc["start"] = {"x": 0.0, "v": 0.0}
-    doc["on_orbit_start"] = {"angle": "x", "rate": "v"}
-    doc["kick"] = {"start": {"x": 2.0}}
-    assert check_rig(RigConfig.from_dict(doc), PlantFMU(hopf_fmu)) == []
+    assert not settable_before_initialisation(v["h"].__class__(name="y", causality="output", variability="continuous"))
+    cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")  # start values x, v: outputs, initial exact
+    assert set(cfg.start) == {"x", "v"}
+    assert check_rig(cfg, PlantFMU(hopf_fmu)) == []
 
 
 def test_kick_through_the_actuator_reaches_the_stable_cycle(hopf_fmu):

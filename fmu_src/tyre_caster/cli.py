@@ -3,12 +3,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from .linear import critical_speeds
-from .parameters import DAMPING_OPTIONS, ParameterError, TyreParameters
+from .parameters import DAMPING_OPTIONS, MAX_SPEED, ParameterError, TyreParameters
 from .plant import PlantError
 from .simulate import simulate
 
@@ -17,7 +20,16 @@ def _params(args: argparse.Namespace, **extra: float) -> TyreParameters:
     return TyreParameters(damping=args.damping, n_patch=args.n_patch, **extra)
 
 
+def _bounded(name: str, value: float, lo: float, hi: float, lo_open: bool = True) -> None:
+    """Options are checked before any work: finite, inside the allowed range, named in the message."""
+    ok = math.isfinite(value) and (value > lo if lo_open else value >= lo) and value <= hi
+    if not ok:
+        raise ParameterError(f"option {name}={value!r} out of range: {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+
+
 def _critical(args: argparse.Namespace) -> int:
+    _bounded("--V-min", args.V_min, 0.0, MAX_SPEED)
+    _bounded("--V-max", args.V_max, args.V_min, MAX_SPEED)
     p = _params(args)
     crossings = critical_speeds(p, V_min=args.V_min, V_max=args.V_max)
     first = next((c for c in crossings if c.loses_stability), None)
@@ -39,6 +51,15 @@ def _critical(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    _bounded("--V", args.V, 0.0, MAX_SPEED)
+    _bounded("--T", args.T, 0.0, 3600.0)
+    _bounded("--dt", args.dt, 1e-6, args.T, lo_open=False)
+    if args.T / args.dt > 2e7:
+        raise ParameterError(f"options --T={args.T!r} / --dt={args.dt!r}: more than 2e7 samples; use a larger --dt")
+    _bounded("--Omega0", abs(args.Omega0), -1.0, 1e3)
+    out = Path(args.out)
+    if not out.parent.is_dir() or not os.access(out.parent, os.W_OK) or out.is_dir():
+        raise ParameterError(f"option --out={args.out!r}: must be a file in an existing, writable folder")
     p = _params(args, V=args.V)
     run = simulate(p, args.T, psi0=args.psi0, Omega0=args.Omega0, dt=args.dt)
     run.to_csv(args.out)

@@ -10,6 +10,9 @@ from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
+#: Highest towing speed accepted [m/s]: bounds the work per simulated second (steps scale with V).
+MAX_SPEED = 30.0
+
 #: Relaxation-zone damping options of model.md section 8 (the patch part is always eq. 11).
 DAMPING_OPTIONS: tuple[str, ...] = ("material", "edge", "contact", "partial", "none")
 
@@ -61,7 +64,11 @@ class TyreParameters:
             raise ParameterError(f"parameter mu_0={self.mu_0!r} out of range: must be >= mu={self.mu!r}")
         if self.damping not in DAMPING_OPTIONS:
             raise ParameterError(f"parameter damping={self.damping!r} not one of {DAMPING_OPTIONS}")
-        if not (isinstance(self.n_patch, int) and 8 <= self.n_patch <= 2000):
+        if not self.V <= MAX_SPEED:
+            raise ParameterError(f"parameter V={self.V!r} out of range: 0 < V <= {MAX_SPEED} m/s")
+        if not isinstance(self.split_rear, bool):
+            raise ParameterError(f"parameter split_rear={self.split_rear!r} must be True or False")
+        if not (isinstance(self.n_patch, int) and not isinstance(self.n_patch, bool) and 8 <= self.n_patch <= 2000):
             raise ParameterError(f"parameter n_patch={self.n_patch!r} out of range: integer in [8, 2000]")
 
     # ---- derived constants -------------------------------------------------------------------

@@ -27,8 +27,6 @@ class HopfOscillator(Fmi2Slave):
         self.gamma = 1.0
         self.kappa = 15.0
         self.mu = -0.5
-        self.x0 = 0.0
-        self.v0 = 0.0
         self.h = 1e-3
         self.u = 0.0
         self.x = 0.0
@@ -43,11 +41,12 @@ class HopfOscillator(Fmi2Slave):
         self.register_variable(Real("v", description="velocity", **out))
         self.register_variable(Real("mu", causality=Fmi2Causality.parameter, variability=Fmi2Variability.tunable,
                                     description="bifurcation parameter"))
-        for name in ("w0", "beta", "gamma", "kappa", "x0", "v0", "h"):
+        for name in ("w0", "beta", "gamma", "kappa", "h"):
             self.register_variable(Real(name, **fixed))
 
     def exit_initialization_mode(self):
-        self.x, self.v = float(self.x0), float(self.v0)
+        # the states are outputs with initial="exact": their start values are the initial conditions
+        self.x, self.v = float(self.x), float(self.v)
         if not (self.h > 0 and self.w0 > 0):
             self._bad = f"parameter h={self.h} and w0={self.w0} must be > 0"
             self.log(self._bad, Fmi2Status.error)

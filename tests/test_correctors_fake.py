@@ -1,0 +1,104 @@
+"""Every corrector on a fake evaluation service with an exactly known root.
+
+The fake answers requests from closed forms instead of a plant, so each corrector's contract can be
+checked exactly: it finds the root to its stated tolerance, in its stated number of evaluations, and
+a fallback is reported in the solution's note, never silent.
+"""
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from cbc_master.correctors import CORRECTORS, Problem, SecantCorrector, make_corrector
+from cbc_master.evaluation import EvalResult
+from cbc_master.service import Cost
+
+P_STAR, A_STAR = 1.3, 0.4
+
+
+@dataclass
+class FakeService:
+    """Phi(p, A1t) = A1t - A1 = k (p - P*) + c (p - P*)^3 (smooth, one root in p at any target);
+    released motion grows at rate lam = k (p - P*)."""
+
+    k: float = 0.8
+    c: float = 0.5
+    noise: float = 0.0
+    cost: Cost = field(default_factory=Cost)
+    seen: list = field(default_factory=list)
+
+    def phi(self, p: float, a: float) -> float:
+        d = p - P_STAR + (a - A_STAR)  # the root moves along a line in (p, A1t): solvable in either unknown
+        return self.k * d + self.c * d**3 + self.noise * math.sin(1e4 * p)
+
+    def evaluate(self, requests):
+        out = []
+        for r in requests:
+            self.seen.append(r)
+            self.cost.evaluations += 1
+            A1 = r.A1 - self.phi(r.parameter, r.A1)
+            lam = self.k * (r.parameter - P_STAR + (r.A1 - A_STAR))
+            ts = list(np.arange(int(r.release)) * 0.3)
+            res = EvalResult(True, A1, 0.0, 6.0, A1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, {}, 1.0, 0.0, 10,
+                             release_amplitudes=[A1 * math.exp(lam * t) for t in ts], release_times=ts,
+                             R_mean=A1)
+            out.append(res)
+        return out
+
+
+def problem(unknown: str, centre: float) -> Problem:
+    p, a = (centre, A_STAR) if unknown == "parameter" else (P_STAR, centre)
+    return Problem(unknown, p, a, 0.05, 0.0, 6.0, None, (-10.0, 10.0))
+
+
+# name -> (tolerance on the unknown, most evaluations)
+CONTRACT = {"seed": (1e-9, 7), "harmonic": (1e-9, 7), "release": (1e-6, 5), "release-harmonic": (1e-6, 5),
+            "secant": (2e-5 / 0.8 * 1.01, 6), "release-bisection": (0.1 / 2**9 * 1.01, 11)}
+
+
+@pytest.mark.parametrize("name", sorted(CORRECTORS))
+@pytest.mark.parametrize("unknown, centre, root", [("parameter", 1.32, P_STAR), ("amplitude", 0.385, A_STAR)])
+def test_each_corrector_finds_the_known_root_within_its_contract(name, unknown, centre, root):
+    tol, most = CONTRACT[name]
+    svc = FakeService()
+    sol = make_corrector(name).solve(svc, problem(unknown, centre))
+    assert sol is not None
+    assert abs(sol.value - root) <= tol, (sol.value, root, sol.note)
+    assert svc.cost.evaluations <= most
+    assert "fallback" not in sol.note
+
+
+def test_every_corrector_has_a_contract():
+    assert set(CONTRACT) == set(CORRECTORS)
+
+
+def test_secant_steps_towards_the_root():
+    """The secant iteration itself (not its fallback) converges on a smooth problem, in few evaluations."""
+    svc = FakeService()
+    sol = SecantCorrector()._secant(svc, problem("parameter", 1.33))
+    assert sol is not None and abs(sol.value - P_STAR) < 3e-5 and svc.cost.evaluations <= 6
+
+
+def test_a_fallback_is_reported_not_silent():
+    svc = FakeService(noise=0.02)  # Phi too rough for secant steps at its tolerance
+    sol = SecantCorrector().solve(svc, problem("parameter", 1.32))
+    assert sol is not None and sol.note.startswith("secant failed, mesh fallback")
+    assert svc.cost.evaluations > 6
+
+
+def test_no_root_near_the_guess_gives_none():
+    """Phi never changes sign and every release grows: each kind of corrector says None."""
+
+    class NoRoot(FakeService):
+        def phi(self, p, a):
+            return 0.1
+
+        def evaluate(self, requests):
+            out = super().evaluate(requests)
+            for r in out:
+                r.release_amplitudes = [r.A1 * math.exp(0.5 * t) for t in r.release_times]
+            return out
+
+    for name in sorted(CORRECTORS):
+        assert make_corrector(name).solve(NoRoot(), problem("parameter", 1.32)) is None, name
