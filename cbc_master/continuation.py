@@ -14,7 +14,8 @@ from typing import Callable
 
 import numpy as np
 
-from .correctors import Corrector, Problem, SeedSurrogateCorrector
+from .correctors import Corrector, Problem, make_corrector
+from .rig_file import DEFAULT_CORRECTOR
 from .evaluation import Anchor, EvalRequest, EvalResult
 from .records import PointRecord, make_point
 from .service import Cost, EvaluationService
@@ -152,7 +153,7 @@ def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_
                           A1_floor: float = 1e-3, progress: Progress = _quiet) -> PointRecord | None:
     """At the stable orbit's parameter, lower the target amplitude until Phi changes sign, then
     solve for the unstable orbit's target amplitude (seed Sect. 4.1)."""
-    corrector = corrector or SeedSurrogateCorrector()
+    corrector = corrector or make_corrector(DEFAULT_CORRECTOR)
     p = stable.parameter
     K = corrector.harmonics
     anchor = Anchor(p, stable.A1, stable.A0, stable.omega, anchor_time, K)
@@ -208,7 +209,7 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
     trace stops `points_after_fold` points after the parameter has turned.
     Returns the new points and why the trace stopped.
     """
-    corrector = corrector or SeedSurrogateCorrector()
+    corrector = corrector or make_corrector(DEFAULT_CORRECTOR)
     K = corrector.harmonics
     pts = list(start)
     new: list[PointRecord] = []

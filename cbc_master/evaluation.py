@@ -195,6 +195,9 @@ class Evaluator:
             rig.cold_start(req.parameter, self._on_orbit_values(req.A1, req.A0, req.omega))
             return []
         if not rig.supports_snapshots:
+            if not rig.tunable:  # no state to run on from at another value: start near the target orbit
+                self._restart_near(req.parameter, req.A1, req.A0, req.omega)
+                return []
             if not rig.active:  # running on from the last state
                 rig.cold_start(req.parameter, self._on_orbit_values(req.A1, req.A0, req.omega))
             self._move_to(req.parameter)

@@ -72,3 +72,27 @@ def test_point_records_carry_costs_and_invasiveness(unstable_points):
     for p in unstable_points:
         assert p.evaluations >= 7 and p.sim_time > 0 and p.wall_time > 0
         assert math.isfinite(p.u_rms) and p.u_rms < 0.2 * 2.0 * p.omega * p.A1  # small next to k_d * rate amplitude
+
+
+def test_shipped_rig_with_default_settings_traces_within_one_percent(hopf_fmu, tmp_path):
+    """The example rig names the states the FMI way (outputs x, v with initial="exact") and sets no
+    corrector: the default (unbiased) one must give the branches and the fold within 1 % of shooting."""
+    import json
+
+    from cbc_master.run import run_trace
+
+    cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
+    assert "corrector" not in (EXAMPLE / "hopf_oscillator.rig.toml").read_text()
+    run_trace(cfg, hopf_fmu, tmp_path, progress=lambda m: None)
+    doc = json.loads((tmp_path / "branch.json").read_text())
+    assert doc["meta"]["status"] == "ok" and doc["meta"]["corrector"] == "secant"
+    for p in (q for q in doc["points"] if q["branch"] == "stable-openloop"):
+        assert p["A1"] == pytest.approx(ref.cycles(p["parameter"])[-1][0], rel=0.01)
+    cbc = sorted((q for q in doc["points"] if q["branch"] == "cbc"), key=lambda q: q["seq"])
+    i_fold = min(range(len(cbc)), key=lambda i: cbc[i]["parameter"])
+    assert i_fold >= 5
+    for p in cbc[:i_fold]:
+        assert p["A1"] == pytest.approx(ref.cycles(p["parameter"])[0][0], rel=0.01)
+    assert cbc[i_fold]["parameter"] == pytest.approx(ref.fold(), rel=0.01)
+    (alive, gone), = doc["meta"]["fold_bracket_open_loop"]
+    assert gone - 0.01 < ref.fold() < alive + 0.01
