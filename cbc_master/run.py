@@ -59,10 +59,29 @@ def fmu_fingerprint(fmu: str | Path) -> dict:
     return {"guid": read_model_description(str(fmu)).guid, "sha256": hashlib.sha256(data).hexdigest()}
 
 
-def _check_resume(first: dict, expected: dict, out: Path) -> None:
+def _flat(d: object, prefix: str = "") -> dict[str, object]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, object] = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def _check_resume(first: dict, expected: dict, out: Path, settings: dict) -> None:
     """Refuse to resume a journal made with another rig, FMU or corrector, naming the difference."""
     names = {"rig": "rig settings (by content)", "fmu": "plant FMU (GUID and file hash)", "corrector": "corrector"}
-    diff = [f"{names[k]}: journal {first.get(k)!r}, now {v!r}" for k, v in expected.items() if first.get(k) != v]
+    diff = []
+    for k, v in expected.items():
+        if first.get(k) == v:
+            continue
+        if k == "rig" and isinstance(first.get("rig_settings"), dict):
+            old, new = _flat(first["rig_settings"]), _flat(settings)
+            keys = sorted(set(old) | set(new), key=str)
+            diff += [f"rig setting {key}: journal {old.get(key)!r}, now {new.get(key)!r}"
+                     for key in keys if old.get(key) != new.get(key)]
+        else:
+            diff.append(f"{names[k]}: journal {first.get(k)!r}, now {v!r}")
     if diff:
         raise RigError([f"--resume into {out}: the journal was made with other settings; "
                         "resume with the same ones, or start anew with --overwrite", *diff])
@@ -99,9 +118,10 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
             if overwrite:
                 for old in out.glob("branch.*"):
                     old.unlink()
-            journal.append({"kind": "meta", **expected, "fmu_path": str(fmu)})
+            journal.append({"kind": "meta", **expected, "fmu_path": str(fmu),
+                            "rig_settings": cfg.file.model_dump(mode="json")})
         else:
-            _check_resume(first, expected, out)
+            _check_resume(first, expected, out, cfg.file.model_dump(mode="json"))
         service = EvaluationService(cfg, fmu, journal, workers=workers, scheduler=scheduler)
     except BaseException:
         journal.close()

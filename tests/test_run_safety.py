@@ -105,7 +105,7 @@ def test_resume_checks_the_fmu_and_the_rig_by_content(ref, tmp_path):
     changed = tmp_path / "changed.toml"
     changed.write_text(Path(rig).read_text().replace("A1_step = 0.08", "A1_step = 0.07"))
     r = cli("trace", "--rig", changed, "--out", out, "--resume")
-    assert r.returncode == 2 and "rig settings (by content)" in r.stderr
+    assert r.returncode == 2 and "rig setting continuation.A1_step: journal 0.08, now 0.07" in r.stderr
     # the same settings by another path spelling, or an identical copy, resume (nothing to do)
     same = tmp_path / "copy.toml"
     same.write_text(Path(rig).read_text())
