@@ -53,3 +53,10 @@ def c_oscillator_fmus(tmp_path_factory) -> dict[str, Path]:
     spec.loader.exec_module(mod)
     out = tmp_path_factory.mktemp("c_oscillator")
     return {"tunable": mod.build(out, tunable=True), "fixed": mod.build(out, tunable=False)}
+
+
+def spread(points: list, k: int) -> list:
+    """k points spread evenly along a list, both ends included (a shooting reference costs ~1 s each)."""
+    if len(points) <= k:
+        return points
+    return [points[round(i * (len(points) - 1) / (k - 1))] for i in range(k)]

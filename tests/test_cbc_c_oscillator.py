@@ -10,11 +10,10 @@ from cbc_master.fmu import PlantFMU
 from cbc_master.rig import RigConfig, check_rig
 from cbc_master.run import run_trace
 
-from conftest import C_EXAMPLE
+from conftest import C_EXAMPLE, spread
 
 RIG = C_EXAMPLE / "c_oscillator.rig.toml"
 TOL = 0.005  # the acceptance: branches and fold within 0.5 % of shooting
-
 
 @pytest.fixture(scope="module", params=["tunable", "fixed"])
 def traced(request, c_oscillator_fmus, tmp_path_factory):
@@ -38,7 +37,7 @@ def test_stable_branch_matches_shooting(traced):
     _, doc = traced
     stable = [p for p in doc["points"] if p["branch"] == "stable-openloop"]
     assert len(stable) >= 10
-    for p in stable:
+    for p in spread(stable, 6):
         A1, omega = ref.cycle(p["parameter"], "stable")
         assert p["A1"] == pytest.approx(A1, rel=TOL)
         assert p["omega"] == pytest.approx(omega, rel=TOL)
@@ -50,13 +49,13 @@ def test_unstable_branch_and_fold_match_shooting(traced):
     i_fold = min(range(len(cbc)), key=lambda i: cbc[i]["parameter"])
     unstable = cbc[: i_fold]  # from the Hopf end up to (not including) the fold point
     assert len(unstable) >= 8 and min(p["A1"] for p in unstable) < 0.2 * ref.fold()[1]
-    for p in unstable:
+    for p in spread(unstable, 8):
         assert p["A1"] == pytest.approx(ref.cycle(p["parameter"], "unstable")[0], rel=TOL)
     assert any(p["stability"] == "unstable" for p in unstable)
     eps_fold, A_fold = ref.fold()
     assert cbc[i_fold]["parameter"] == pytest.approx(eps_fold, rel=TOL)
     assert cbc[i_fold]["A1"] == pytest.approx(A_fold, rel=0.05)  # flat in A1 at a fold: a loose check
-    for p in cbc[i_fold + 1:]:  # past the fold: the stable branch
+    for p in spread(cbc[i_fold + 1:], 3):  # past the fold: the stable branch
         assert p["A1"] == pytest.approx(ref.cycle(p["parameter"], "stable")[0], rel=TOL)
     (alive, gone), = doc["meta"]["fold_bracket_open_loop"]
     assert gone < eps_fold < alive and alive - gone <= TOL * abs(eps_fold) * 2

@@ -3,7 +3,7 @@ import math
 
 import hopf_reference as ref
 import pytest
-from conftest import EXAMPLE
+from conftest import EXAMPLE, spread
 
 from cbc_master.continuation import enter_unstable_branch, open_loop_sweep, trace
 from cbc_master.journal import Journal
@@ -86,12 +86,12 @@ def test_shipped_rig_with_default_settings_traces_within_one_percent(hopf_fmu, t
     run_trace(cfg, hopf_fmu, tmp_path, progress=lambda m: None)
     doc = json.loads((tmp_path / "branch.json").read_text())
     assert doc["meta"]["status"] == "ok" and doc["meta"]["corrector"] == "secant"
-    for p in (q for q in doc["points"] if q["branch"] == "stable-openloop"):
+    for p in spread([q for q in doc["points"] if q["branch"] == "stable-openloop"], 5):
         assert p["A1"] == pytest.approx(ref.cycles(p["parameter"])[-1][0], rel=0.01)
     cbc = sorted((q for q in doc["points"] if q["branch"] == "cbc"), key=lambda q: q["seq"])
     i_fold = min(range(len(cbc)), key=lambda i: cbc[i]["parameter"])
     assert i_fold >= 5
-    for p in cbc[:i_fold]:
+    for p in spread(cbc[:i_fold], 6):
         assert p["A1"] == pytest.approx(ref.cycles(p["parameter"])[0][0], rel=0.01)
     assert cbc[i_fold]["parameter"] == pytest.approx(ref.fold(), rel=0.01)
     (alive, gone), = doc["meta"]["fold_bracket_open_loop"]
