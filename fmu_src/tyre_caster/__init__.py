@@ -7,4 +7,9 @@ from .plant import OUTPUT_NAMES, PlantError, PlantState, TyreCasterPlant
 
 __all__ = ["DAMPING_OPTIONS", "ParameterError", "TyreParameters", "OUTPUT_NAMES", "PlantError", "PlantState",
            "TyreCasterPlant"]
-__version__ = "0.1.0"
+try:  # the version has one home: pyproject.toml (installed metadata)
+    from importlib.metadata import PackageNotFoundError, version as _version
+
+    __version__ = _version("shimmy-cbc")
+except PackageNotFoundError:  # a copy outside an installation (e.g. bundled in an FMU)
+    __version__ = "unknown"
