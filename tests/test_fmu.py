@@ -1,6 +1,7 @@
 """The tyre FMU through fmpy against the in-process plant (the bundled copy is a separate module)."""
 import numpy as np
 import pytest
+from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
 from cbc_master.fmu import FMUStepError, PlantFMU
@@ -25,6 +26,15 @@ def test_capabilities_declared(tyre_fmu):
     for name in ("psi", "Omega", "F_tyre", "M_tyre", "q_L", "x_L", "x_R", "x_R2", "full_sliding"):
         assert f.variables[name].causality == "output"
     assert f.variables["psi"].unit == "rad" and f.variables["M_ctrl"].unit == "N.m"
+
+
+def test_default_experiment_and_declared_speed_range(tyre_fmu):
+    md = read_model_description(str(tyre_fmu))
+    ex = md.defaultExperiment
+    assert (float(ex.startTime), float(ex.stopTime), float(ex.stepSize)) == (0.0, 10.0, 0.005)
+    v = {x.name: x for x in md.modelVariables}
+    assert (float(v["V"].min), float(v["V"].max)) == (0.01, 30.0)
+    assert (int(v["n_patch"].min), int(v["n_patch"].max)) == (8, 2000)
 
 
 def test_fmu_reproduces_in_process_plant_with_control_input(tyre_fmu):
@@ -113,13 +123,15 @@ def test_bad_parameter_is_logged_and_not_fatal(tyre_fmu, params, word):
         assert np.isfinite(g.get("psi"))
 
 
-def test_bad_tunable_value_mid_run_gives_non_ok_step(tyre_fmu):
+def test_bad_tunable_value_mid_run_is_refused_and_the_run_goes_on(tyre_fmu):
     with open_fmu(tyre_fmu, V=1.6, Omega0=1.0) as f:
         f.do_step(0.01)
-        f.set({"V": -2.0})
-        with pytest.raises(FMUStepError, match="doStep") as e:
-            f.do_step(0.01)
+        with pytest.raises(FMUStepError, match="setReal") as e:
+            f.set({"V": -2.0})
         assert any("V=-2.0" in m for m in e.value.log)
+        assert f.get("V") == 1.6  # the last valid value is kept
+        f.do_step(0.01)
+        assert np.isfinite(f.get("psi"))
 
 
 def test_mixed_communication_steps_match_constant_steps(tyre_fmu):
