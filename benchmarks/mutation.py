@@ -1,0 +1,199 @@
+"""Mutation testing of ``cbc_master/`` with mutmut 3 (issue 14). Not run in CI: it lives in benchmarks/.
+
+    python benchmarks/mutation.py                      # fresh clone in /tmp/shimmy-mutation, full run
+    python benchmarks/mutation.py --keep               # reuse the clone and mutmut's cache (incremental)
+    python benchmarks/mutation.py --keep NAME ...      # re-test only these mutants
+    python benchmarks/mutation.py --report-only        # print the ratio of the last run
+    python benchmarks/mutation.py --include-reporting  # also mutate plots.py and study.py (see below)
+    python benchmarks/mutation.py --without-survivor-tests   # the selection before tests/test_mutation_survivors.py
+
+What it does, in a clone of the committed state (never in the working tree):
+
+1. ``git clone`` the repository into --clone (``--keep``: reuse it), append a ``[tool.mutmut]``
+   section to the clone's pyproject.toml;
+2. create the clone's ``mutants/`` folder *before* mutmut starts and run mutmut with
+   ``PYTHONPATH=<clone>/mutants``. Both matter: the package is installed in editable mode, so
+   without the PYTHONPATH entry ``import cbc_master`` (and every ``python -m cbc_master.cli`` a test
+   starts) can resolve to the original sources; and a sys.path entry that does not exist yet when
+   Python starts is cached as "no finder" for the life of the process, so mutants/ must exist first;
+3. ``python -m mutmut run --max-children N``;
+4. read ``mutmut results --all true`` and print the kill ratio
+
+       killed / (killed + survived + no tests),   timeouts (and segfaults) counted as killed
+
+   with timeouts, "no tests" (mutants in code that no selected test reaches in-process) and
+   survivors listed separately, per file, before and after excluding the reporting modules.
+
+Cost (2 cores, mutmut 3.10, commit a2f5f99): generating the 5071 mutants ~75 s, stats and clean run
+~4 min, then ~60-150 mutants/min while the cheap ones last; after 28 min 3581 were done and the rest
+(the FMU-path functions, several seconds of simulation per mutant) would have taken well over the
+40 minutes aimed at, so a complete run is a job of 1-2 hours. Re-test chosen mutants with --keep NAME ...
+
+Test selection: a FAST subset (each test at most a few seconds). Left out on purpose:
+the slow FMU runs (kill -9 and resume, parallel = serial, Dask, the tyre smoke run, the known-answer
+sweep, the unbiased-corrector studies, kill at random moments), each tens of seconds per mutant.
+Tests that start ``python -m cbc_master.cli`` in a subprocess do run the mutant (mutmut hands it on
+through MUTANT_UNDER_TEST, and PYTHONPATH points at mutants/), but mutmut maps mutants to tests by
+in-process calls only, so such tests are never picked for a mutant that only the subprocess reaches.
+
+Excluded from mutation unless --include-reporting: ``cbc_master/plots.py`` (matplotlib figures, no
+test asserts on a figure) and ``cbc_master/study.py`` (the whole-paper study, reached only by
+tests/test_reproduce.py, minutes per run). Mutating them adds ~1800 mutants the fast subset cannot kill.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+REPORTING = ["cbc_master/plots.py", "cbc_master/study.py"]
+
+SLOW = [  # deselected from the files below (seconds each, under mutmut's trampolines tens of seconds)
+    "tests/test_cbc_master.py::test_killed_run_resumes_to_the_same_branch",
+    "tests/test_cbc_master.py::test_parallel_and_serial_runs_give_identical_branches",
+    "tests/test_cbc_master.py::test_dask_cluster_gives_the_same_results_as_serial",
+    "tests/test_cbc_master.py::test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed",
+]
+TESTS = [
+    "tests/test_correctors_fake.py",
+    "tests/test_rig_file.py",
+    "tests/test_properties.py",
+    "tests/test_cbc_master.py",
+    "tests/test_run_safety.py::test_journal_lock_is_released_on_close",
+]
+SURVIVOR_TESTS = "tests/test_mutation_survivors.py"  # tests written against the survivors of the first run
+
+
+def toml_list(xs: list[str]) -> str:
+    return "[" + ", ".join(f'"{x}"' for x in xs) + "]"
+
+
+def mutmut_config(include_reporting: bool, survivor_tests: bool, clone: Path) -> str:
+    selection = list(TESTS)
+    if survivor_tests and (clone / SURVIVOR_TESTS).exists():
+        selection.append(SURVIVOR_TESTS)
+    for t in SLOW:
+        selection += ["--deselect", t]
+    return "\n".join([
+        "",
+        "[tool.mutmut]",
+        'source_paths = ["cbc_master/"]',
+        f"do_not_mutate = {toml_list([] if include_reporting else REPORTING)}",
+        'also_copy = ["build_fmu.py", "docs/", "fmu_src/"]',
+        # deterministic hypothesis examples, so a verdict does not depend on the draw
+        'pytest_add_cli_args = ["-p", "no:cacheprovider", "--hypothesis-seed=0"]',
+        f"pytest_add_cli_args_test_selection = {toml_list(selection)}",
+        "",
+    ])
+
+
+def setup_clone(clone: Path, source: Path, keep: bool, include_reporting: bool, survivor_tests: bool,
+                commit: str | None = None) -> None:
+    if clone.exists() and not keep:
+        shutil.rmtree(clone)
+    if not clone.exists():
+        subprocess.run(["git", "clone", "-q", str(source), str(clone)], check=True)
+        if commit:
+            subprocess.run(["git", "-C", str(clone), "checkout", "-q", commit], check=True)
+    if survivor_tests and (source / SURVIVOR_TESTS).exists():  # may not be committed yet: take the working copy
+        shutil.copy2(source / SURVIVOR_TESTS, clone / SURVIVOR_TESTS)
+    py = clone / "pyproject.toml"
+    text = py.read_text()
+    text = text.split("\n[tool.mutmut]")[0].rstrip("\n") + "\n"
+    py.write_text(text + mutmut_config(include_reporting, survivor_tests, clone))
+    (clone / "mutants").mkdir(exist_ok=True)  # must exist before Python starts (see the docstring)
+
+
+def env_for(clone: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str((clone / "mutants").resolve())
+    env.pop("MUTANT_UNDER_TEST", None)
+    return env
+
+
+def results(clone: Path) -> dict[str, str]:
+    out = subprocess.run([sys.executable, "-m", "mutmut", "results", "--all", "true"], cwd=clone,
+                         env=env_for(clone), capture_output=True, text=True, check=True).stdout
+    res = {}
+    for line in out.splitlines():
+        m = re.match(r"\s+(\S+__mutmut_\d+): (.+)$", line)
+        if m:
+            res[m.group(1)] = m.group(2).strip()
+    return res
+
+
+KILLED = {"killed", "timeout", "segfault", "caught by type check"}
+
+
+def report(res: dict[str, str], excluded_modules: tuple[str, ...] = ()) -> dict:
+    by_file: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    for name, status in res.items():
+        module = name.split(".x")[0] if ".x" in name else name.rsplit(".", 1)[0]
+        by_file[module][status] += 1
+    total = collections.Counter()
+    print(f"{'module':32s} {'killed':>7s} {'timeout':>7s} {'survived':>8s} {'no tests':>8s} {'other':>6s}"
+          f" {'ratio':>7s}   (other: not checked yet; left out of the ratio)")
+    for module in sorted(by_file):
+        c = by_file[module]
+        if module in excluded_modules:
+            continue
+        total += c
+        print(line(module, c))
+    print(line("TOTAL", total))
+    return total
+
+
+def line(name: str, c: collections.Counter) -> str:
+    killed = sum(c[s] for s in KILLED)
+    survived, none = c["survived"], c["no tests"]
+    other = sum(v for s, v in c.items() if s not in KILLED | {"survived", "no tests"})
+    denom = killed + survived + none
+    ratio = f"{100 * killed / denom:6.1f}%" if denom else "   -  "
+    return f"{name:32s} {killed - c['timeout']:7d} {c['timeout']:7d} {survived:8d} {none:8d} {other:6d} {ratio:>7s}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("mutants", nargs="*",
+                    help="test only these mutant names (with --keep: re-test them in the existing clone)")
+    ap.add_argument("--clone", type=Path, default=Path("/tmp/shimmy-mutation"))
+    ap.add_argument("--source", type=Path, default=ROOT, help="git repository to clone (default: this one)")
+    ap.add_argument("--commit", help="check this commit out in the clone (default: the source's HEAD)")
+    ap.add_argument("--keep", action="store_true", help="reuse the clone and mutmut's cache")
+    ap.add_argument("--max-children", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--include-reporting", action="store_true", help="also mutate plots.py and study.py")
+    ap.add_argument("--without-survivor-tests", action="store_true",
+                    help=f"leave {SURVIVOR_TESTS} out of the selection (the 'before' ratio)")
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args(argv)
+    clone = args.clone.resolve()
+
+    if not args.report_only:
+        setup_clone(clone, args.source, args.keep, args.include_reporting, not args.without_survivor_tests,
+                    args.commit)
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children),
+                        *args.mutants], cwd=clone, env=env_for(clone))
+        print(f"\nmutmut run: {time.perf_counter() - t0:.0f} s wall")
+    res = results(clone)
+    print("\nkill ratio = killed / (killed + survived + no tests); timeouts count as killed\n")
+    report(res)
+    if args.include_reporting:
+        print("\nwithout the reporting modules (plots.py, study.py):\n")
+        report(res, excluded_modules=tuple(m[:-3].replace("/", ".") for m in REPORTING))
+    survivors = sorted(n for n, s in res.items() if s not in KILLED)
+    print(f"\n{len(survivors)} not killed (survived / no tests / other); `mutmut show NAME` in {clone}:")
+    for n in survivors:
+        print(f"  {res[n]:10s} {n}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
