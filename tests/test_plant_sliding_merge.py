@@ -50,8 +50,18 @@ def test_fold_is_converged_in_the_step_and_independent_of_the_split():
                               tol=1e-3)
             assert fb.gone < fb.alive
             brackets[(n_patch, split)] = fb
+    # the brackets overlap within 0.0025 m/s: no bracket lies more than that above another
+    gap = max(b.gone for b in brackets.values()) - min(b.alive for b in brackets.values())
+    assert gap <= 0.0025, {k: (b.gone, b.alive) for k, b in brackets.items()}
     lo = min(b.gone for b in brackets.values())
     hi = max(b.alive for b in brackets.values())
-    assert hi - lo <= 0.0025 + 1e-3, {k: (b.gone, b.alive) for k, b in brackets.items()}
     # the fold lies well below the linear critical speed (a subcritical Hopf point at ~1.87 m/s)
     assert 1.1 < lo < hi < 1.3
+
+
+def test_full_sliding_cycle_repeats_from_cycle_to_cycle():
+    """The force jumps of full sliding (Coulomb sign reversal, return to partial sliding) are located
+    inside the step, so the stable cycle at 1.5 m/s (27 % of it in full sliding) repeats to < 0.05 deg."""
+    cyc = stable_cycle(TyreParameters(), 1.5, via=(), settle=10.0, record=7.0)
+    assert len(cyc.A1) >= 15
+    assert np.degrees(cyc.fluctuation) < 0.05, np.degrees(cyc.A1)

@@ -15,21 +15,22 @@ from .parameters import ParameterError, TyreParameters
 from .plant import PlantState, TyreCasterPlant
 
 
-def first_harmonic(t: np.ndarray, psi: np.ndarray, Omega: np.ndarray) -> np.ndarray:
+def first_harmonic(t: np.ndarray, psi: np.ndarray, Omega: np.ndarray, samples: int = 1024) -> np.ndarray:
     """First-harmonic amplitude of psi over each whole period (between upward zero crossings of Omega).
 
-    Why A1 and not (max - min)/2: the peak of a sampled record jitters with the sample phase; the
-    Fourier integral over a period does not (trapezoid rule on the record's own samples).
+    Why A1 and not (max - min)/2: the peak of a sampled record jitters with the sample phase. So would
+    a Fourier integral over a window of whole samples (its length misses the period by up to one step,
+    an error of order A h / T); the crossings are therefore interpolated and psi is resampled over
+    exactly one period.
     """
     up = np.nonzero((Omega[:-1] < 0) & (Omega[1:] >= 0))[0]
+    tc = t[up] - Omega[up] * (t[up + 1] - t[up]) / (Omega[up + 1] - Omega[up])
     out = []
-    for i0, i1 in zip(up[:-1], up[1:]):
-        ts, ps = t[i0: i1 + 1], psi[i0: i1 + 1]
-        T = ts[-1] - ts[0]
-        w = 2 * math.pi / T
-        c = np.trapezoid(ps * np.cos(w * ts), ts) * 2 / T
-        s = np.trapezoid(ps * np.sin(w * ts), ts) * 2 / T
-        out.append(math.hypot(c, s))
+    for ta, tb in zip(tc[:-1], tc[1:]):
+        ts = np.linspace(ta, tb, samples, endpoint=False)
+        ps = np.interp(ts, t, psi)
+        ph = 2 * math.pi * (ts - ta) / (tb - ta)
+        out.append(2 * abs(np.mean(ps * np.exp(-1j * ph))))
     return np.array(out)
 
 

@@ -42,6 +42,7 @@ STATUS_TEXT = {
     4: "non-finite state",
 }
 
+EVENT_SUBSTEPS = 16  # sub-steps of a step that meets a force jump in full sliding (advance)
 U_LO = 1e-9      # first spacing of the graded boundary search [m] (model.md 9.5)
 GROW = 1.25      # ratio of the graded grid
 TOL_ABS = 1e-14  # boundary tolerance [m]
@@ -577,33 +578,68 @@ def _rhs(y, H, n, t_start, p, W, mem, update_mem, m_ctrl, out, f):
 
 
 @njit(cache=True)
+def _heun(y, H, n, t_start, p, W, mem, h, m_ctrl, out, f0, f1, ys):
+    """One Heun step of size h from y (in place). The stage state joins the history virtually as its
+    newest point H[:, n]; nothing is stored. Returns (status, full sliding at y, full sliding at the stage)."""
+    st = _rhs(y, H, n, t_start, p, W, mem, True, m_ctrl, out, f0)
+    if st != 0:
+        return st, False, False
+    full0 = out[O_FULL] > 0.5
+    ys[0] = y[0] + h
+    for i in range(3):
+        ys[i + 1] = y[i + 1] + h * f0[i]
+    H[0, n] = ys[0]
+    for i in range(3):
+        H[i + 1, n] = ys[i + 1]
+    H[4, n] = _q_l_rate(ys[1], ys[2], ys[3], p)
+    st = _rhs(ys, H, n + 1, t_start, p, W, mem, False, m_ctrl, out, f1)
+    if st != 0:
+        return st, full0, False
+    full1 = out[O_FULL] > 0.5
+    y[0] = ys[0]
+    for i in range(3):
+        y[i + 1] = y[i + 1] + 0.5 * h * (f0[i] + f1[i])
+    return 0, full0, full1
+
+
+@njit(cache=True)
+def _slip(y, p):
+    """Patch-averaged slip velocity V sin(psi) + l Omega: its sign is the Coulomb force's in full sliding."""
+    return p[P_V] * math.sin(y[1]) + p[P_L] * y[2]
+
+
+@njit(cache=True)
 def advance(y, H, n, t_start, p, W, mem, h, nsteps, m_ctrl, out):
     """nsteps Heun steps of size h; appends each accepted state to H. Returns (n, status).
 
     Heun (explicit trapezoid, order 2): with h equal to the tau spacing both stages fall on
-    stored history samples, so no interpolation error enters at constant step.
+    stored history samples, so no interpolation error enters at constant step. Full sliding has two
+    force jumps of up to 2 mu F_z inside a step (the Coulomb sign reversal and the return to partial
+    sliding); a step that starts in full sliding and meets one of them is redone in EVENT_SUBSTEPS
+    equal sub-steps (only the step's end joins the history), which locates the jump to h/EVENT_SUBSTEPS
+    instead of h (model.md 11).
     """
     f0 = np.empty(3)
     f1 = np.empty(3)
     ys = np.empty(4)
+    y0 = np.empty(4)
+    mem0 = np.empty(mem.shape[0])
     for _ in range(nsteps):
-        st = _rhs(y, H, n, t_start, p, W, mem, True, m_ctrl, out, f0)
+        y0[:] = y
+        mem0[:] = mem
+        st, full0, full1 = _heun(y, H, n, t_start, p, W, mem, h, m_ctrl, out, f0, f1, ys)
         if st != 0:
             return n, st
-        ys[0] = y[0] + h
-        for i in range(3):
-            ys[i + 1] = y[i + 1] + h * f0[i]
-        # the stage state joins the history virtually as its newest point
-        H[0, n] = ys[0]
-        for i in range(3):
-            H[i + 1, n] = ys[i + 1]
-        H[4, n] = _q_l_rate(ys[1], ys[2], ys[3], p)
-        st = _rhs(ys, H, n + 1, t_start, p, W, mem, False, m_ctrl, out, f1)
-        if st != 0:
-            return n, st
-        y[0] = ys[0]
-        for i in range(3):
-            y[i + 1] = y[i + 1] + 0.5 * h * (f0[i] + f1[i])
+        event = full0 and (not full1 or _slip(y0, p) * _slip(ys, p) < 0.0)
+        if event:
+            y[:] = y0
+            mem[:] = mem0
+            hs = h / EVENT_SUBSTEPS
+            for k in range(EVENT_SUBSTEPS):
+                st, _, _ = _heun(y, H, n, t_start, p, W, mem, hs, m_ctrl, out, f0, f1, ys)
+                if st != 0:
+                    return n, st
+            y[0] = y0[0] + h  # keep the history on its uniform grid
         if not (math.isfinite(y[1]) and math.isfinite(y[2]) and math.isfinite(y[3])):
             return n, 4
         H[0, n] = y[0]
