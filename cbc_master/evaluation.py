@@ -252,8 +252,6 @@ class Evaluator:
             res.restarts = self.restarts - r0
             return res
         res = _result(rig, tracker, verdict)
-        window = verdict.window if verdict is not None else tracker.periods[-1:]
-        res.top = float(np.mean([p.top for p in window])) if window else math.nan
         if res.settled and res.A1 > rig.cfg.openloop.alive and math.isfinite(res.top):
             rig.orbit = (res.A1, res.A0, res.omega, res.top)
         res.shape = list(ctl.shape)
@@ -275,6 +273,11 @@ class Evaluator:
         return res
 
 
+def steps_for(duration: float, dt: float) -> int:
+    """Communication steps a run of ``duration`` takes (the cost accounting counts the same)."""
+    return int(math.ceil(duration / dt - 1e-9))
+
+
 def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0):
     """Closed (or open) loop for at most `duration`; stops early when the gate says settled.
 
@@ -283,7 +286,7 @@ def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0
     """
     tracker = PeriodTracker(harmonics)
     dt = rig.cfg.dt
-    n = int(math.ceil(duration / dt - 1e-9))
+    n = steps_for(duration, dt)
     verdict = None
     fmu = rig.fmu
     has_torque = bool(rig.vr_torque)
@@ -331,4 +334,4 @@ def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:
     return EvalResult(settled, A1, A0, om, mean("peak"), spread, mean("u_rms"),
                       float(max(p.u_peak for p in window)), mean("u_psi"), mean("u_rate"), mean("plant_rms"),
                       recs, 0.0, 0.0, len(tracker.periods), None if settled else "not settled within max_time",
-                      R_mean=mean("R_mean"))
+                      R_mean=mean("R_mean"), top=mean("top"))

@@ -35,9 +35,9 @@ def _problem(entry: object) -> str | None:
 class Journal:
     """The journal of one output folder, opened for a new run, a resume or an overwrite."""
 
-    def __init__(self, path: str | Path, mode: Mode | bool = "new"):
-        if isinstance(mode, bool):  # the old resume flag
-            mode = "resume" if mode else "overwrite"
+    def __init__(self, path: str | Path, mode: Mode = "new"):
+        if mode not in ("new", "resume", "overwrite"):
+            raise ValueError(f"mode={mode!r}: expected 'new', 'resume' or 'overwrite'")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.evals: dict[str, dict] = {}

@@ -7,7 +7,6 @@ FMU instance, created on first use.
 """
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 import os
 import threading
@@ -16,7 +15,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from .evaluation import EvalRequest, EvalResult, Evaluator
+from .evaluation import EvalRequest, EvalResult, Evaluator, steps_for
 from .journal import Journal
 from .rig import Rig, RigConfig
 
@@ -148,7 +147,7 @@ class EvaluationService:
             a = req.anchor if self.rig.tunable else replace(req.anchor, parameter=req.parameter)
             if a not in self._anchors_seen:
                 self._anchors_seen.add(a)
-                self.cost.sim_time += math.ceil(a.duration / self.cfg.dt - 1e-9) * self.cfg.dt
+                self.cost.sim_time += steps_for(a.duration, self.cfg.dt) * self.cfg.dt
         self.cost.restarts += r.restarts
         return r
 

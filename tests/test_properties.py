@@ -12,7 +12,7 @@ from cbc_master.rig import RigConfig, RigError
 from conftest import ROOT
 
 TYRE = tomllib.loads((ROOT / "fmu_src" / "tyre_caster.rig.toml").read_text())
-SECTIONS = [s for s in ("step", "control", "measure", "openloop", "continuation", "signals", "parameter", "start")]
+SECTIONS = ["step", "control", "measure", "openloop", "continuation", "signals", "parameter", "start"]
 junk = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.floats(allow_nan=True),
                  st.text(max_size=8), st.lists(st.floats(allow_nan=False, allow_infinity=False), max_size=3),
                  st.dictionaries(st.text(max_size=4), st.integers(), max_size=2))

@@ -5,6 +5,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from fmpy.model_description import ScalarVariable
 
 from cbc_master.fmu import PlantFMU
 from cbc_master.rig import RigConfig, RigError, check_rig, settable_before_initialisation
@@ -90,7 +91,7 @@ def test_start_values_follow_the_fmi_table(hopf_fmu):
     assert settable_before_initialisation(v["x"])       # output, initial exact (the example's states)
     assert settable_before_initialisation(v["u"])       # input
     assert settable_before_initialisation(v["mu"])      # tunable parameter (default initial exact)
-    assert not settable_before_initialisation(v["h"].__class__(name="y", causality="output", variability="continuous"))
+    assert not settable_before_initialisation(ScalarVariable(name="y", causality="output", variability="continuous"))
     cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")  # start values x, v: outputs, initial exact
     assert set(cfg.start) == {"x", "v"}
     assert check_rig(cfg, PlantFMU(hopf_fmu)) == []
