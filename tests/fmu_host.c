@@ -1,12 +1,17 @@
 /* A minimal non-Python FMI 2.0 co-simulation host for tests/test_fmu_hosts.py.
  *
  *   fmu_host <unzipped FMU dir> <model identifier> <GUID> <vr V> <vr M_ctrl> <vr Omega0> <vr psi> <vr Omega> <steps>
+ *            [<cycles>]
  *
  * dlopens binaries/linux64/<model>.so, instantiates, sets Omega0 and V, initialises, steps with a
  * sinusoidal torque printing "step psi Omega" (%.17g), takes an FMU state half way, checks that
  * rollback and serialize/deserialize reproduce the second half bit for bit, checks that a refused
  * value returns fmi2Error, frees everything, dlcloses and exits 0. Exit codes: 2 no library /
  * function, 3 fmi2Instantiate failed (its log is on stderr), 4 an FMI call failed, 5 mismatch.
+ *
+ * With <cycles>, it first runs 50 warm-up and then <cycles> instantiate / set V / initialise / step /
+ * refused set / state get-serialize-deserialize-free / terminate / free cycles, printing
+ * "rss <kB after warm-up> <kB after half> <kB after all>" (VmRSS) before the run above.
  */
 #include <dlfcn.h>
 #include <math.h>
@@ -38,6 +43,16 @@ static void *sym(const char *name) {
     return p;
 }
 
+static long rss_kb(void) {
+    FILE *f = fopen("/proc/self/status", "r");
+    char line[256];
+    long kb = -1;
+    while (f && fgets(line, sizeof line, f))
+        if (strncmp(line, "VmRSS:", 6) == 0) kb = atol(line + 6);
+    if (f) fclose(f);
+    return kb;
+}
+
 #define CHECK(call)                                                       \
     do {                                                                  \
         fmi2Status st_ = (call);                                          \
@@ -48,8 +63,8 @@ static void *sym(const char *name) {
     } while (0)
 
 int main(int argc, char **argv) {
-    if (argc != 10) {
-        fprintf(stderr, "usage: %s dir model guid vrV vrM vrOmega0 vrPsi vrOmega steps\n", argv[0]);
+    if (argc != 10 && argc != 11) {
+        fprintf(stderr, "usage: %s dir model guid vrV vrM vrOmega0 vrPsi vrOmega steps [cycles]\n", argv[0]);
         return 1;
     }
     const char *dir = argv[1], *model = argv[2], *guid = argv[3];
@@ -81,7 +96,39 @@ int main(int argc, char **argv) {
     fmi2DeSerializeFMUstateTYPE *deser = (fmi2DeSerializeFMUstateTYPE *)sym("fmi2DeSerializeFMUstate");
 
     fmi2CallbackFunctions cb = {logger, calloc, free, NULL, NULL};
+    fmi2CallbackFunctions quiet = {NULL, calloc, free, NULL, NULL};  /* the cycles' refusals are expected */
     snprintf(uri, sizeof uri, "file://%s/resources", dir);
+    int cycles = argc == 11 ? atoi(argv[10]) : 0;
+    long marks[3] = {0, 0, 0};
+    for (int k = 0; k < (cycles > 0 ? 50 + cycles : 0); k++) {
+        if (k == 50) marks[0] = rss_kb();
+        if (k == 50 + cycles / 2) marks[1] = rss_kb();
+        fmi2Component m = instantiate("cycle", fmi2CoSimulation, guid, uri, &quiet, fmi2False, fmi2False);
+        if (m == NULL) return 3;
+        fmi2Real v = 1.6, neg = -1.0;
+        fmi2FMUstate st = NULL, st2 = NULL;
+        size_t n = 0;
+        CHECK(setReal(m, &vrV, 1, &v));
+        CHECK(setup(m, fmi2False, 0.0, 0.0, fmi2False, 0.0));
+        CHECK(enter(m));
+        CHECK(exitInit(m));
+        CHECK(doStep(m, 0.0, 0.005, fmi2True));
+        if (setReal(m, &vrV, 1, &neg) != fmi2Error) return 4;
+        CHECK(getState(m, &st));
+        CHECK(serSize(m, st, &n));
+        fmi2Byte *b = malloc(n);
+        CHECK(ser(m, st, b, n));
+        CHECK(deser(m, b, n, &st2));
+        free(b);
+        CHECK(freeState(m, &st));
+        CHECK(freeState(m, &st2));
+        CHECK(terminate(m));
+        freeInstance(m);
+    }
+    if (cycles > 0) {
+        marks[2] = rss_kb();
+        fprintf(stderr, "rss %ld %ld %ld\n", marks[0], marks[1], marks[2]);
+    }
     fmi2Component c = instantiate("chost", fmi2CoSimulation, guid, uri, &cb, fmi2False, fmi2False);
     if (c == NULL) return 3;
     fmi2Real om0 = 5.0, V = 1.6, bad = -1.0, got;

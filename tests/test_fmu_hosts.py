@@ -31,8 +31,8 @@ def host(tmp_path_factory, tyre_fmu):
     if cc is None:
         pytest.skip("no C compiler (cc) on PATH: the C host test needs one")
     with zipfile.ZipFile(tyre_fmu) as z:
-        if "binaries/linux64/TyreCaster_pythonfmu.so" not in z.namelist():
-            pytest.skip("FMU built without the C shim (no cc)")
+        if "resources/shimmy_python.txt" not in z.namelist():  # written only with the FMU's own binary
+            pytest.skip("FMU built without its C binary (no cc)")
         record = z.read("resources/shimmy_python.txt").decode()
     if "libpython=/" not in record:
         pytest.skip("the building Python has no shared libpython: a C host cannot start it (docs/fmu-hosts.md)")

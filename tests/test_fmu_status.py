@@ -28,8 +28,8 @@ _IDS = itertools.count()
 @pytest.fixture(scope="module")
 def fmu(tyre_fmu):
     with zipfile.ZipFile(tyre_fmu) as z:
-        if "binaries/linux64/TyreCaster_pythonfmu.so" not in z.namelist():
-            pytest.skip("FMU built without the C shim (no cc): pythonfmu alone cannot return fmi2Error")
+        if "resources/shimmy_python.txt" not in z.namelist():  # written only with the FMU's own binary
+            pytest.skip("FMU built without its C binary (no cc): pythonfmu's alone cannot return fmi2Error")
     md = read_model_description(str(tyre_fmu))
     return md, extract(str(tyre_fmu)), {v.name: v.valueReference for v in md.modelVariables}
 
@@ -296,33 +296,45 @@ def test_state_restored_after_a_refusal_is_bit_exact(fmu):
 
 # ---- memory over many instances ------------------------------------------------------------------
 CYCLES = textwrap.dedent("""
-    import gc, sys
+    import ctypes, gc, sys
     from fmpy import read_model_description, extract
-    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
     md = read_model_description(sys.argv[1]); d = extract(sys.argv[1])
+    vr = {v.name: v.valueReference for v in md.modelVariables}
     s = FMU2Slave(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier, instanceName="m")
+    cb = fmi2CallbackFunctions()  # one set for all cycles; the refused calls below log errors: not printed
+    cb.logger = fmi2CallbackLoggerTYPE(lambda *args: None)
     def rss():
         return int(next(l for l in open("/proc/self/status") if l.startswith("VmRSS")).split()[1])
-    def cycle():
-        s.instantiate(); s.setupExperiment(startTime=0); s.enterInitializationMode(); s.exitInitializationMode()
-        s.doStep(0, 0.005); s.terminate(); s.fmi2FreeInstance(s.component)
-    for _ in range(100):
+    vr_V, bad_V = (ctypes.c_uint * 1)(vr["V"]), (ctypes.c_double * 1)(-1.0)  # (new ctypes array types are
+    def cycle():                                                               #  cyclic garbage of the host)
+        s.instantiate(callbacks=cb); s.setupExperiment(startTime=0); s.enterInitializationMode()
+        s.exitInitializationMode(); s.doStep(0, 0.005)
+        assert s.dll.fmi2SetReal(s.component, vr_V, 1, bad_V) == 3
+        st = s.getFMUstate(); st2 = s.deSerializeFMUstate(s.serializeFMUstate(st)); s.setFMUstate(st2)
+        s.freeFMUstate(st); s.freeFMUstate(st2); s.terminate(); s.fmi2FreeInstance(s.component)
+    for _ in range(50):
         cycle()
-    gc.collect(); r0, p0 = rss(), len(sys.path)
-    for _ in range(int(sys.argv[2])):
-        cycle()
-    gc.collect()
-    print(rss() - r0, len(sys.path) - p0)
+    marks, p0 = [], len(sys.path)
+    for i in range(int(sys.argv[2]) + 1):
+        if i % (int(sys.argv[2]) // 2) == 0:
+            gc.collect(); marks.append(rss())
+        if i < int(sys.argv[2]):
+            cycle()
+    print(marks[1] - marks[0], marks[2] - marks[1], len(sys.path) - p0)
 """)
 
 
 def test_memory_does_not_grow_over_1000_instantiate_free_cycles(tyre_fmu):
     n = 1000
     out = subprocess.run([sys.executable, "-c", CYCLES, str(tyre_fmu), str(n)], capture_output=True, text=True,
-                         timeout=300, env={**os.environ, "PYTHONPATH": ""})
+                         timeout=600, env={**os.environ, "PYTHONPATH": ""})
     assert out.returncode == 0, out.stderr[-2000:]
-    grown_kb, path_growth = map(int, out.stdout.split())
-    # measured: ~2.5 kB per cycle (pythonfmu's own findClass leak, ~0.85 kB of Python objects, plus
-    # allocator noise); the full slave script before the entry stub leaked 29.6 kB per cycle
-    assert grown_kb < 6 * n, f"RSS grew {grown_kb} kB over {n} cycles"
+    first_kb, second_kb, path_growth = map(int, out.stdout.split())
+    # each cycle: instantiate, initialise, step, a refused set, get/serialize/deserialize/set/free states,
+    # free. Measured (docs/fmu-hosts.md 5): 130-170 kB over cycles 50-550 (the same as the slave class
+    # alone in plain Python, no FMI: allocator warm-up), 0-35 kB over 550-1050; with pythonfmu's binary
+    # (findClass and log-message leaks, slave instances left to the cyclic GC) 1.42-1.46 MB and 0.52-0.55 MB.
+    assert first_kb < 0.6 * n / 2, f"RSS grew {first_kb} kB over cycles 50-550"
+    assert second_kb < 0.2 * n / 2, f"RSS grew {second_kb} kB over cycles 550-1050"
     assert path_growth == 0
