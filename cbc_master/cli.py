@@ -14,6 +14,25 @@ from .journal import JournalError
 from .run import TraceFailed
 
 
+def default_rig() -> str:
+    """The default rig file of ``reproduce``: the tyre rig file installed with the package ``shimmy_fmu``
+    (in a checkout: fmu_src/tyre_caster.rig.toml), relative to the current folder when it is below it.
+    Found without importing anything; the old relative path when shimmy_fmu is not installed."""
+    import importlib.util
+    import os
+
+    fallback = "fmu_src/tyre_caster.rig.toml"
+    try:
+        spec = importlib.util.find_spec("shimmy_fmu")
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or not spec.submodule_search_locations:
+        return fallback
+    rig = (Path(list(spec.submodule_search_locations)[0]) / "tyre_caster.rig.toml").resolve()
+    cwd = Path.cwd().resolve()
+    return os.path.relpath(rig, cwd) if cwd in rig.parents else str(rig)
+
+
 def _fmu_path(args, cfg: RigConfig) -> str:
     path = args.fmu or cfg.fmu
     if not path:
@@ -78,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="overrides the rig file's [continuation] corrector (default there: secant). "
                         + "; ".join(f"{k}: {v}" for k, v in CORRECTOR_HELP.items()))
     r = sub.add_parser("reproduce", help="the whole study of the rig's [study] section (the paper's results)")
-    r.add_argument("--rig", default="fmu_src/tyre_caster.rig.toml", help="rig file with a [study] section")
+    r.add_argument("--rig", default=default_rig(),
+                   help="rig file with a [study] section (default: the tyre rig file packaged with shimmy_fmu)")
     r.add_argument("--out", default="results", help="output folder (default: results)")
     r.add_argument("--quick", action="store_true", help="coarse version for CI (the rig's [study.quick])")
     r.add_argument("--resume", action="store_true", help="continue an interrupted study")

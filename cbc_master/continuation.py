@@ -9,15 +9,16 @@ the evaluation service.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 
-from .correctors import Corrector, Problem, make_corrector
+from .correctors import BracketCorrector, Corrector, Problem, make_corrector
 from .rig_file import DEFAULT_CORRECTOR
 from .evaluation import Anchor, EvalRequest, EvalResult
-from .records import PointRecord, make_point
+from .records import (NO_DEPARTURE, Departure, PointRecord, departure, interpolate_result, make_point, settling,
+                      stability_from_departures)
 from .service import Cost, EvaluationService
 
 Progress = Callable[[str], None]
@@ -46,54 +47,87 @@ def _snapshot(rig, old=None):
     return rig.snapshot() if rig.supports_snapshots else None
 
 
-def open_loop_sweep(service: EvaluationService, start: float, step: float, down_to: float, up_to: float,
-                    alive: float, bisect: int = 3, progress: Progress = _quiet) -> SweepResult:
-    """Stable orbits from a large kick at `start`, then running on while stepping the parameter
-    down and up; where the amplitude falls below `alive`, or does not settle (the slow passage
-    past a fold), the cycle has disappeared, and the bracket is narrowed by bisection from a
-    snapshot of the last live state (when supported). Each direction starts from the orbit at
-    `start` (restored from its snapshot, or kicked again without snapshot support)."""
-    cfg = service.cfg
-    gate = cfg.openloop.gate
-    rig = service.rig
-    kick = EvalRequest(start, 0.0, 0.0, 1.0, control=False, kick=True, start="continue", gate=gate)
-    c0 = service.cost.copy()
-    res = service.evaluate([kick])[0]
-    points: list[PointRecord] = []
-    lost = []
+@dataclass(frozen=True)
+class SweepChain:
+    """One chain of the open-loop sweep: a kick at `kick_at`, then running on while the parameter
+    steps by `step` in `direction` as far as `until`. A chain depends on nothing before it, so
+    chains run at once on separate instances and give the same points wherever they run."""
+
+    kick_at: float
+    direction: int
+    until: float
+    record_kick: bool = True   # the kicked orbit is a point of this chain (not for a second chain from start)
+
+
+def sweep_chains(start: float, step: float, down_to: float, up_to: float,
+                 kicks: tuple[float, ...] = ()) -> list[SweepChain]:
+    """Down from `start`; up from `start`, started again by a kick at each of `kicks` (put on the
+    sweep's grid start + k step), each chain ending a step before the next one starts."""
+    grid = sorted({start + round((k - start) / step) * step for k in kicks if start < k <= up_to + 1e-12})
+    chains = [SweepChain(start, -1, down_to)]
+    ups = [start, *grid]
+    for i, k in enumerate(ups):
+        until = ups[i + 1] - 0.5 * step if i + 1 < len(ups) else up_to
+        chains.append(SweepChain(k, +1, until, record_kick=i > 0))
+    return chains
+
+
+def _run_chain(runner, chain: SweepChain, step: float, alive: float, bisect: int, gate) -> tuple:
+    """One chain on one instance: (points, lost brackets, why the kick found no cycle or None, messages)."""
+    cfg = runner.cfg
+    rig = runner.rig
+    msgs: list[str] = []
+    c0 = runner.cost.copy()
+    kick = EvalRequest(chain.kick_at, 0.0, 0.0, 1.0, control=False, kick=True, start="continue", gate=gate)
+    res = runner.evaluate([kick])[0]
     if not (res.settled and res.A1 > alive):
-        why = (f"no stable cycle at {cfg.parameter}={start:.6g} from the kick: A1={res.A1:.3g} "
+        why = (f"no stable cycle at {cfg.parameter}={chain.kick_at:.6g} from the kick: A1={res.A1:.3g} "
                f"(alive above {alive:g}), settled={res.settled}" + (f"; {res.error}" if res.error else ""))
-        progress(f"open loop: {why}")
-        return SweepResult(points, lost, failure=why)
-    points.append(_stable_point(start, res, service.cost - c0))
-    progress(f"open loop {cfg.parameter}={start:.4g}: A1={res.A1:.5g} peak={res.peak:.5g} omega={res.omega:.4g}")
-    at_start = _snapshot(rig)
-    for direction, limit in ((-1, down_to), (+1, up_to)):
-        if direction > 0:
-            if at_start is not None:
-                rig.restore(at_start)
-            else:
-                service.evaluate([kick])
-        p = start + direction * step
-        last_alive = (start, _snapshot(rig))
-        while (p - limit) * direction <= 1e-12:
-            c0 = service.cost.copy()
-            res = service.evaluate([EvalRequest(p, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
-            if not (res.settled and res.A1 > alive):  # a slow drift past a fold is not a cycle
-                progress(f"open loop {cfg.parameter}={p:.4g}: cycle gone (A1={res.A1:.3g}, settled={res.settled})")
-                lost.append(_bisect(service, last_alive, p, alive, gate, bisect, points, progress))
-                break
-            points.append(_stable_point(p, res, service.cost - c0))
-            progress(f"open loop {cfg.parameter}={p:.4g}: A1={res.A1:.5g} peak={res.peak:.5g} "
-                     f"omega={res.omega:.4g} settled={res.settled}")
-            last_alive = (p, _snapshot(rig, last_alive[1]))
-            p += direction * step
-        else:  # reached the limit with the cycle alive: the last snapshot is not needed
-            if last_alive[1] is not None:
-                rig.free(last_alive[1])
-    if at_start is not None:
-        rig.free(at_start)
+        return [], [], why, [f"open loop: {why}"]
+    points = [_stable_point(chain.kick_at, res, runner.cost - c0)] if chain.record_kick else []
+    msgs.append(f"open loop {cfg.parameter}={chain.kick_at:.4g} (kick): A1={res.A1:.5g} peak={res.peak:.5g} "
+                f"omega={res.omega:.4g}")
+    lost = []
+    p = chain.kick_at + chain.direction * step
+    last_alive = (chain.kick_at, _snapshot(rig))
+    while (p - chain.until) * chain.direction <= 1e-12:
+        c0 = runner.cost.copy()
+        res = runner.evaluate([EvalRequest(p, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
+        if not (res.settled and res.A1 > alive):  # a slow drift past a fold is not a cycle
+            msgs.append(f"open loop {cfg.parameter}={p:.4g}: cycle gone (A1={res.A1:.3g}, settled={res.settled})")
+            lost.append(_bisect(runner, last_alive, p, alive, gate, bisect, points, msgs.append))
+            break
+        points.append(_stable_point(p, res, runner.cost - c0))
+        msgs.append(f"open loop {cfg.parameter}={p:.4g}: A1={res.A1:.5g} peak={res.peak:.5g} "
+                    f"omega={res.omega:.4g} settled={res.settled}")
+        last_alive = (p, _snapshot(rig, last_alive[1]))
+        p += chain.direction * step
+    else:  # reached the end with the cycle alive: the last snapshot is not needed
+        if last_alive[1] is not None:
+            rig.free(last_alive[1])
+    return points, lost, None, msgs
+
+
+def open_loop_sweep(service: EvaluationService, start: float, step: float, down_to: float, up_to: float,
+                    alive: float, bisect: int = 3, progress: Progress = _quiet,
+                    kicks: tuple[float, ...] = ()) -> SweepResult:
+    """Stable orbits from a large kick at `start`, then running on while stepping the parameter
+    down and up (like turning the belt speed of a rig); where the amplitude falls below `alive`, or
+    does not settle (the slow passage past a fold), the cycle has disappeared, and the bracket is
+    narrowed by bisection from a snapshot of the last live state (when supported). The chains of
+    :func:`sweep_chains` run at once with workers; the points are the same either way."""
+    gate = service.cfg.openloop.gate
+    chains = sweep_chains(start, step, down_to, up_to, kicks)
+    done = service.run_chains(_run_chain, [(c, step, alive, bisect, gate) for c in chains])
+    points: list[PointRecord] = []
+    lost: list = []
+    for chain, (pts, chain_lost, why, msgs) in zip(chains, done):
+        for m in msgs:
+            progress(m)
+        if why is not None and chain is chains[0]:
+            return SweepResult([], [], failure=why)
+        points += pts
+        lost += chain_lost
     points.sort(key=lambda q: q.parameter)
     return SweepResult(points, lost)
 
@@ -148,18 +182,190 @@ def _point(cert: Certificate, corrector: str, parameter: float, A1t: float, dc: 
                       note=note, below=cert.below, above=cert.above, delta=cert.delta, min_rate=cert.min_rate)
 
 
+def _branch_slope(history: list[PointRecord], p: float, A: float) -> tuple[float, float]:
+    """dA1/dparameter of the branch at the new point (p, A) and an estimate of its error, from the
+    secant to the last point and, with two earlier points, the tangent of the parabola through all
+    three (the difference of the two is the error). Infinite slope and error at a vertical branch."""
+    if not history:
+        return 0.0, math.inf
+    b = history[-1]
+    if p == b.parameter:
+        return math.inf, math.inf
+    secant = (A - b.A1) / (p - b.parameter)
+    if len(history) < 2:
+        return secant, 0.25 * abs(secant)
+    a = history[-2]
+    if a.parameter in (b.parameter, p):
+        return secant, abs(secant)
+    # parabola A(p) through the three points, its derivative at p
+    x, y = np.array([a.parameter, b.parameter, p]), np.array([a.A1, b.A1, A])
+    c2, c1, _ = np.polyfit(x - p, y, 2)
+    return float(c1), abs(float(c1) - secant)
+
+
+def _noise(service: EvaluationService, r: EvalResult) -> float:
+    """Amplitude scatter a release cannot be told apart from: the hold's own, and at least the rig's
+    declared period-to-period scatter of open-loop orbits (certificate_noise, a fraction of A1;
+    held orbits are steadier than released ones, e.g. the tyre's full-sliding orbits)."""
+    spread = r.spread if math.isfinite(r.spread) else 0.0
+    return max(spread, service.cfg.continuation.certificate_noise * abs(r.A1))
+
+
+def _crosses_branch(history: list[PointRecord], p: float, A_from: float, A_to: float) -> bool:
+    """Does an earlier part of the traced branch (not the last two segments) pass the parameter p
+    at an amplitude strictly between A_from and A_to? Then a release held at A_to is on the far side
+    of another orbit."""
+    lo, hi = sorted((A_from, A_to))
+    for a, b in zip(history[:-3], history[1:-2]):
+        if (a.parameter - p) * (b.parameter - p) <= 0 and a.parameter != b.parameter:
+            A = a.A1 + (b.A1 - a.A1) * (p - a.parameter) / (b.parameter - a.parameter)
+            if lo < A < hi:
+                return True
+    return False
+
+
+def _response(service: EvaluationService, prob: Problem, sol, orbit: EvalResult, A1t: float,
+              slope: float) -> tuple[str, str]:
+    """Last resort for an orbit whose releases all stayed within the noise: how far the held orbit
+    followed its target across the bracket, r = d(A1 - branch) / d(target - branch).
+
+    Why it decides: averaged to one amplitude, the held motion obeys dA/dt = f(A) + g (A_target - A)
+    with a stabilising gain g > 0, so dA_held/dA_target = g / (g - f'(A)): below 1 where the orbit
+    attracts (f' < 0), above 1 where it repels. Decided only when r is 3 standard errors from 1;
+    no exponent (g is not known)."""
+    (xa, ra), (xb, rb), _ = sol.bracket
+    pa, ta = prob.at(xa)
+    pb, tb = prob.at(xb)
+    p_new = prob.at(sol.value)[0]
+    off = lambda p, t, r: (t - A1t - slope * (p - p_new), r.A1 - orbit.A1 - slope * (p - p_new))  # noqa: E731
+    (tau_a, d_a), (tau_b, d_b) = off(pa, ta, ra), off(pb, tb, rb)
+    if tau_b == tau_a:
+        return "undetermined", ""
+    r = (d_b - d_a) / (tau_b - tau_a)
+    err = math.hypot(_noise(service, ra), _noise(service, rb)) / abs(tau_b - tau_a)
+    verdict = "stable" if r + 3 * err < 1 else "unstable" if r - 3 * err > 1 else "undetermined"
+    return verdict, f"; held-orbit response dA1/dtarget = {r:.3g} +- {err:.2g} (< 1 attracts, > 1 repels)"
+
+
+def _decide(below: list, above: list, delta: float):
+    """Per side the release that decides; of those, one held within 3 x the certificate offset
+    `delta` (the linear regime) if any, the one furthest from the orbit among them; then the verdict
+    of the two sides, the exponent and its error."""
+    def key(d: Departure):
+        near = abs(d.d0) <= 3.0 * delta
+        return (d.verdict != "within noise", near, abs(d.d0) if near else -abs(d.d0))
+
+    pick = lambda side: max(side, key=key, default=NO_DEPARTURE)  # noqa: E731
+    b, a = pick(below), pick(above)
+    return (*stability_from_departures(b, a), b, a)
+
+
+def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[PointRecord], corrector: str,
+                  c0: Cost, note: str, stiff_side: int = 0) -> tuple[PointRecord, int | None]:
+    """The point of a bracket solution: the orbit interpolated at the root of Phi, and its stability
+    from where each release went relative to the branch at the release's own parameter (the branch
+    through the new point with the local slope; its uncertainty counts as noise).
+
+    Where that leaves it undetermined (a stiff orbit), it is released again from larger target
+    offsets at its own parameter: on the side `stiff_side` (-1, +1) that decided the last stiff
+    point, else on both. Returns the point and the side that decided it as a stiff orbit (None if
+    it was not one)."""
+    (xa, ra), (xb, rb), w = sol.bracket
+    p_new, A1t = prob.at(sol.value)
+    orbit = interpolate_result(ra, rb, w)
+    slope, slope_err = (0.0, 0.0) if prob.unknown == "amplitude" else _branch_slope(history, p_new, orbit.A1)
+    below, above = [], []
+    delta = certificate_offset(service, orbit.A1)
+    for x, r in sol.released:
+        p_i = prob.at(x)[0]
+        dp = p_i - p_new
+        A_ref = orbit.A1 + (slope * dp if dp else 0.0)
+        noise = max(_noise(service, r), abs(dp) * slope_err if dp else 0.0)
+        dep = departure(r, A_ref, noise) if math.isfinite(A_ref) and math.isfinite(noise) else NO_DEPARTURE
+        if _crosses_branch(history, p_i, A_ref, r.A1):
+            # held beyond another part of the branch (near a fold): the release says nothing of this orbit
+            dep = replace(dep, verdict="within noise")
+        if math.isfinite(dep.d0):
+            (below if dep.d0 < 0 else above).append(dep)
+    stability, lam, lam_err, b, a = _decide(below, above, delta)
+    extra = ""
+    decided_by = None
+    if stability == "undetermined":
+        # a stiff orbit (held orbits within the noise of the branch): release from larger offsets at
+        # the point's own parameter, where the reference is the point itself
+        c = service.cfg.continuation
+        big = max(3.0 * certificate_offset(service, orbit.A1), c.certificate_stiff * orbit.A1)
+        periods = max(c.certificate_periods, 6.0)
+        sides = (stiff_side,) if stiff_side else (-1, +1)
+        reqs = [EvalRequest(p_new, max(A1t + sgn * big, 0.0), orbit.A0, orbit.omega, anchor=prob.anchor,
+                            harmonics=prob.harmonics, release=periods) for sgn in sides]
+        for sgn, r in zip(sides, service.evaluate(reqs)):
+            # only a return counts from so far off: a release that leaves may have crossed another orbit.
+            # One that came to rest on the orbit says where the orbit is better than the interpolation
+            A = r.release_amplitudes
+            rested = len(A) >= 3 and abs(A[-1] - A[-2]) <= _noise(service, r) and abs(A[-1] - orbit.A1) <= 0.01 * orbit.A1
+            dep = departure(r, A[-1] if rested else orbit.A1, _noise(service, r))
+            if dep.verdict != "towards":
+                dep = settling(r, _noise(service, r))
+            if dep.verdict != "towards" or _crosses_branch(history, p_new, orbit.A1, r.A1):
+                dep = replace(dep, verdict="within noise")
+            if math.isfinite(dep.d0):
+                (below if dep.d0 < 0 else above).append(dep)
+            if dep.verdict == "towards" and decided_by is None:
+                decided_by = sgn
+        stability, lam, lam_err, b, a = _decide(below, above, delta)
+        extra = f"; stiff orbit, released again from target offset{'s -/+' if len(sides) == 2 else ''} " \
+                f"{' '.join(f'{sgn * big:+.3g}' for sgn in sides)}"
+        if stability == "undetermined":
+            stability, why = _response(service, prob, sol, orbit, A1t, slope)
+            extra += why
+    dc = service.cost - c0
+    method = (f"releases from held orbits below/above the branch (d0 {b.d0:+.3g} / {a.d0:+.3g}): "
+              f"{b.verdict} / {a.verdict}, departure rates {b.rate:+.3g} / {a.rate:+.3g} 1/s{extra}")
+    pt = make_point("cbc", corrector, p_new, A1t, orbit, dc.evaluations, dc.sim_time, dc.wall_time,
+                    stability=stability, method=method, note=note)
+    pt.growth_below, pt.growth_above = b.rate, a.rate
+    pt.certificate_delta = max(abs(b.d0) if math.isfinite(b.d0) else 0.0, abs(a.d0) if math.isfinite(a.d0) else 0.0)
+    pt.exponent, pt.exponent_err = lam, lam_err
+    return pt, decided_by
+
+
+def _accept(service: EvaluationService, prob: Problem, sol, history: list[PointRecord], corrector: Corrector,
+            anchor: Anchor | None, release_periods: float, c0: Cost, note: str,
+            stiff_side: int = 0) -> tuple[PointRecord, int | None]:
+    """A solution becomes a point: from its bracket when it has one, else certified by three
+    evaluations at the root (the accepted point's own and releases just below and above it)."""
+    if sol.bracket is not None:
+        return bracket_point(service, prob, sol, history, corrector.name, c0, note, stiff_side)
+    p_new, A1t = prob.at(sol.value)
+    cert = certify(service, p_new, A1t, prob.A0, prob.omega, anchor, release_periods, harmonics=corrector.harmonics)
+    return _point(cert, corrector.name, p_new, A1t, service.cost - c0, note), None
+
+
+def certificate_offset(service: EvaluationService, A1: float) -> float:
+    """Amplitude offset of the certificate's held orbits from the branch: large enough to stand out
+    of the noise, small enough for the linear regime."""
+    c = service.cfg.continuation
+    return max(c.certificate_delta * A1, c.certificate_delta_min)
+
+
 def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
                           anchor_time: float, corrector: Corrector | None = None, release_periods: float = 6.0,
                           A1_floor: float = 1e-3, progress: Progress = _quiet) -> PointRecord | None:
     """At the stable orbit's parameter, lower the target amplitude until Phi changes sign, then
-    solve for the unstable orbit's target amplitude (seed Sect. 4.1)."""
+    solve for the unstable orbit's target amplitude (seed Sect. 4.1). For the bracket corrector the
+    walk's steps grow by half each time (the unstable orbit may lie far below the stable one), the
+    root is first placed by the secant of the walk's last two values of Phi and held from there;
+    the mesh correctors get the seed's even walk and the bracket's midpoint (their contracts)."""
     corrector = corrector or make_corrector(DEFAULT_CORRECTOR)
+    bracketing = isinstance(corrector, BracketCorrector)
     p = stable.parameter
     K = corrector.harmonics
     anchor = Anchor(p, stable.A1, stable.A0, stable.omega, anchor_time, K)
     c0 = service.cost.copy()
-    A_hi = stable.A1
-    A = stable.A1 - walk_step
+    A_hi, phi_hi = stable.A1, 0.0
+    step = walk_step
+    A = stable.A1 - step
     bracket = None
     while A > A1_floor:
         r = service.evaluate([EvalRequest(p, A, stable.A0, stable.omega, anchor=anchor, harmonics=K)])[0]
@@ -167,30 +373,84 @@ def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_
             phi = corrector.phi(A, r)
             progress(f"entering unstable branch: A1_target={A:.5g} Phi={phi:+.3g}")
             if phi > 0:
-                bracket = (A, A_hi)
+                bracket = (A, A_hi, phi, phi_hi)
                 break
-            A_hi = A
-        A -= walk_step
+            A_hi, phi_hi = A, phi
+        step *= 1.5 if bracketing else 1.0
+        if A - step > A1_floor:
+            A -= step
+        elif A > 2 * A1_floor:
+            A = 0.5 * (A + A1_floor)
+        else:
+            break
     if bracket is None:
         return None
-    prob = Problem("amplitude", p, 0.5 * sum(bracket), max(half_width, 0.5 * (bracket[1] - bracket[0])),
-                   stable.A0, stable.omega, anchor, (A1_floor, stable.A1), K)
+    lo_A, hi_A, phi_lo, phi_hi = bracket
+    if bracketing:
+        centre = lo_A + (hi_A - lo_A) * phi_lo / (phi_lo - phi_hi) if phi_hi < 0 else 0.5 * (lo_A + hi_A)
+        # hold from near the root, not from the stable orbit: a hold that must travel far is not settled
+        # to the accuracy of Phi when the gate lets it go
+        anchor = Anchor(p, centre, stable.A0, stable.omega, anchor_time, K)
+    else:
+        centre, half_width = 0.5 * (lo_A + hi_A), max(half_width, 0.5 * (hi_A - lo_A))
+    prob = Problem("amplitude", p, centre, half_width,
+                   stable.A0, stable.omega, anchor, (A1_floor, stable.A1), K, offset=certificate_offset(service, centre),
+                   release=service.cfg.continuation.certificate_periods)
     sol = corrector.solve(service, prob)
     if sol is None:
         return None
-    cert = certify(service, p, sol.value, stable.A0, stable.omega, anchor, release_periods, harmonics=K)
-    return _point(cert, corrector.name, p, sol.value, service.cost - c0, "branch start from the stable orbit")
+    return _accept(service, prob, sol, [], corrector, anchor, release_periods, c0,
+                   "branch start from the stable orbit")[0]
 
 
-def _line_problem(a: PointRecord, b: PointRecord, ds: float, sp: float, sA: float, anchor: Anchor,
-                  K: int) -> Problem:
-    """Pseudo-arclength: predict along the secant of the last two points (in scaled (parameter,
-    amplitude) coordinates) and correct on the line through the prediction orthogonal to it."""
+def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, anchor: Anchor,
+                  K: int, offset: float) -> Problem:
+    """Pseudo-arclength: predict along the branch's own history in scaled (parameter, amplitude)
+    coordinates and correct on the line through the prediction orthogonal to it.
+
+    With three points the prediction follows the parabola through them in arclength (a secant of
+    two otherwise), and the step is cut so that the tangent turns by at most 0.35 rad: the branch
+    bends sharply into a fold, where a straight step overshoots its tip. The bracket half-width
+    `offset` (in units of the line) is kept within [0.05, 1] x the step (a wider bracket would
+    interpolate the root over a nonlinear Phi; stiff orbits get releases of their own)."""
+    q = [np.array([p.parameter / sp, p.A1_target / sA]) for p in history[-3:]]
+    b = q[-1]
+    t = q[-1] - q[-2]
+    t = t / np.linalg.norm(t)
+    bend = 0.0
+    if len(q) == 3:
+        s1 = -float(np.linalg.norm(q[1] - q[0])) - float(np.linalg.norm(q[2] - q[1]))
+        s2 = -float(np.linalg.norm(q[2] - q[1]))
+        S = np.array([[s1 * s1, s1, 1.0], [s2 * s2, s2, 1.0], [0.0, 0.0, 1.0]])
+        c = np.linalg.solve(S, np.array(q))  # rows: second-order, first-order, constant coefficients
+        d1, d2 = c[1], 2 * c[0]
+        speed = float(np.linalg.norm(d1))
+        if speed > 0:
+            bend = abs(float(d1[0] * d2[1] - d1[1] * d2[0])) / speed**3  # curvature at the last point
+            if bend * ds > 0.35:
+                ds = 0.35 / bend
+            pred = c[0] * ds * ds + c[1] * ds + c[2]
+            t = 2 * c[0] * ds + c[1]
+            t = t / np.linalg.norm(t)
+        else:
+            pred = b + ds * t
+    else:
+        pred = b + ds * t
+    tp, tA = float(t[0]), float(t[1])
+    h = min(max(offset, 0.05 * ds), 1.0 * ds)
+    last = history[-1]
+    reach = max(2.0 * ds, 1.5 * h)
+    return Problem("line", float(pred[0]) * sp, float(pred[1]) * sA, 0.5 * ds, last.A0, last.omega, anchor,
+                   (-reach, reach), K, direction=(-tA * sp, tp * sA), offset=h)
+
+
+def _geometric_offset(history: list[PointRecord], sp: float, sA: float, delta: float) -> float:
+    """Bracket half-width on the line that moves a held orbit off the branch by `delta` at fixed
+    parameter, if the control could hold it anywhere: delta |tp| / sA (tp: the parameter component
+    of the unit tangent)."""
+    a, b = history[-2], history[-1]
     tp, tA = (b.parameter - a.parameter) / sp, (b.A1_target - a.A1_target) / sA
-    norm = math.hypot(tp, tA)
-    tp, tA = tp / norm, tA / norm
-    return Problem("line", b.parameter + ds * tp * sp, b.A1_target + ds * tA * sA, 0.5 * ds, b.A0, b.omega, anchor,
-                   (-2.0 * ds, 2.0 * ds), K, direction=(-tA * sp, tp * sA))
+    return delta * abs(tp) / math.hypot(tp, tA) / sA
 
 
 def trace(service: EvaluationService, start: list[PointRecord], direction: int, A1_step: float, A1_min: float,
@@ -218,11 +478,18 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
     reason = "max_points reached"
     ds = 1.0
     after_fold = 0
+    c0 = service.cost.copy()  # a point's cost includes its failed attempts
+    reach = 0.0               # departure from the branch per unit of bracket half-width, last bracket
+    stiff: int | None = None  # the last point was a stiff orbit, decided by a release on this side
     while len(new) < max_points:
         last = pts[-1]
         anchor = Anchor(last.parameter, last.A1_target, last.A0, last.omega, anchor_time, K)
         if arclength and len(pts) >= 2:
-            prob = _line_problem(pts[-2], pts[-1], ds, half_width, A1_step, anchor, K)
+            delta = certificate_offset(service, last.A1)
+            # the held orbit moves off the branch by less than its target (the more, the more the orbit
+            # attracts): scale the bracket by what the last bracket achieved
+            offset = delta / reach if reach else _geometric_offset(pts, half_width, A1_step, delta)
+            prob = _line_problem(pts, ds, half_width, A1_step, anchor, K, offset)
         else:
             A1t = last.A1_target + direction * A1_step
             if len(pts) >= 2 and pts[-1].A1_target != pts[-2].A1_target:
@@ -239,7 +506,8 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
         if not win_lo <= p_pred <= win_hi:
             reason = f"{service.cfg.parameter} left [{win_lo:.4g}, {win_hi:.4g}] ({p_pred:.4g})"
             break
-        c0 = service.cost.copy()
+        # the bracket's releases cannot move a stiff orbit: hold only, and release it on its side
+        prob = replace(prob, release=0.0 if stiff else service.cfg.continuation.certificate_periods)
         sol = corrector.solve(service, prob)
         if sol is None and prob.unknown == "line" and ds > 0.3:
             ds *= 0.5
@@ -251,26 +519,29 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             # for the amplitude there
             back = math.copysign(1.0, pts[-1].parameter - pts[-2].parameter) * (1 if after_fold else -1)
             prob = Problem("amplitude", float(np.clip(last.parameter + back * half_width, lo, hi)), last.A1_target,
-                           A1_step, last.A0, last.omega, anchor, (A1_min, A1_max), K)
+                           A1_step, last.A0, last.omega, anchor, (A1_min, A1_max), K,
+                           offset=certificate_offset(service, last.A1_target),
+                           release=0.0 if stiff else service.cfg.continuation.certificate_periods)
             progress(f"turning point: solving for the amplitude at {service.cfg.parameter}={prob.parameter:.5g}")
             sol = corrector.solve(service, prob)
         if sol is None:
             reason = f"no root near {service.cfg.parameter}={p_pred:.5g}, A1_target={A_pred:.5g}"
             break
-        p_new, A1t = prob.at(sol.value)
-        cert = certify(service, p_new, A1t, last.A0, last.omega, anchor, release_periods, harmonics=K)
-        dc = service.cost - c0
-        pt = _point(cert, corrector.name, p_new, A1t, dc, sol.note)
-        progress(f"CBC point {service.cfg.parameter}={pt.parameter:.5g} A1_target={A1t:.5g} A1={pt.A1:.5g} "
-                 f"{pt.stability} ({dc.evaluations} evaluations, {dc.sim_time:.0f} s simulated)"
+        pt, stiff = _accept(service, prob, sol, pts, corrector, anchor, release_periods, c0, sol.note, stiff or 0)
+        progress(f"CBC point {service.cfg.parameter}={pt.parameter:.5g} A1_target={pt.A1_target:.5g} A1={pt.A1:.5g} "
+                 f"{pt.stability} (exponent {pt.exponent:+.3g} 1/s; {pt.evaluations} evaluations, "
+                 f"{pt.sim_time:.0f} s simulated)"
                  + (f"; {sol.note}" if "fallback" in sol.note else ""))
         if len(pts) >= 2 and (pt.parameter - pts[-1].parameter) * (pts[-1].parameter - pts[-2].parameter) < 0:
             progress(f"the parameter turned: fold near {service.cfg.parameter}={pts[-1].parameter:.5g}")
             after_fold = max(after_fold, 1)
         elif after_fold:
             after_fold += 1
+        if prob.unknown == "line" and sol.bracket is not None and pt.certificate_delta > 0:
+            reach = pt.certificate_delta / max(abs(x - sol.value) for x, _ in sol.released)
         pts.append(pt)
         new.append(pt)
+        c0 = service.cost.copy()
         ds = min(1.0, ds * 1.5)
         if on_point:
             on_point(pt)

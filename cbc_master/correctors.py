@@ -12,6 +12,7 @@ when no root lies inside.
 """
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
 
@@ -38,6 +39,8 @@ class Problem:
     harmonics: int = 0            # shape-matched target (control.py) when > 0
     polished: bool = False        # already re-solved around a root found on a widened mesh
     direction: tuple[float, float] = (0.0, 0.0)  # (d parameter, d A1) per unit x, for "line"
+    offset: float = 0.0           # bracket half-width in the unknown (BracketCorrector; 0: a quarter of half_width)
+    release: float = 0.0          # BracketCorrector: release each hold for this many periods (the certificate)
 
     @property
     def centre(self) -> float:
@@ -68,6 +71,8 @@ class Solution:
     samples: list[tuple[float, float]] = field(default_factory=list)  # (unknown, Phi) of settled evaluations
     unsettled: int = 0
     note: str = ""
+    bracket: tuple | None = None  # ((x_a, result_a), (x_b, result_b), w): the root interpolated at weight w
+    released: list = field(default_factory=list)  # (x, result) of every evaluation released after its hold
 
 
 def poly_root(xs: np.ndarray, ys: np.ndarray, centre: float, lo: float, hi: float, degree: int = 3) -> float | None:
@@ -294,7 +299,83 @@ class SecantCorrector(Corrector):
         return None
 
 
+def _parabola_root(ok: list, a: tuple, b: tuple, linear: float) -> float:
+    """Root in (a, b) of the parabola through a, b and the next-nearest sample; the linear root when
+    there is no third sample or the parabola has no root between a and b."""
+    others = [e for e in ok if e is not a and e is not b]
+    if not others:
+        return linear
+    c = min(others, key=lambda e: min(abs(e[0] - a[0]), abs(e[0] - b[0])))
+    xs, ys = np.array([a[0], b[0], c[0]]), np.array([a[2], b[2], c[2]])
+    roots = np.roots(np.polyfit(xs - linear, ys, 2)) + linear
+    inside = [float(r.real) for r in roots if abs(r.imag) < 1e-12 and min(a[0], b[0]) < r.real < max(a[0], b[0])]
+    return min(inside, key=lambda r: abs(r - linear)) if inside else linear
+
+
+class BracketCorrector(Corrector):
+    """Two held orbits either side of the prediction in one parallel batch, each released after its
+    hold; the root of Phi is interpolated between them (secant steps until Phi changes sign), and the
+    same releases certify the orbit's stability (continuation.py), so a point costs two evaluations
+    when the predictor is good. Where no sign change is found within `max_evals`: on a
+    pseudo-arclength line None (the continuation shortens the step, which is cheaper than a mesh),
+    otherwise the harmonic-target mesh, which says so in its note."""
+
+    name = "bracket"
+
+    def __init__(self, harmonics: int = 6, release_until: float = 0.5, max_evals: int = 6):
+        self.harmonics, self.release_until, self.max_evals = harmonics, release_until, max_evals
+
+    def _evaluate(self, service: EvaluationService, problem: Problem, xs: list[float]) -> list:
+        """Hold, then release for problem.release periods (ended early once the motion is gone)."""
+        periods = problem.release
+        reqs = [replace(problem.request(x), release=periods, release_until=self.release_until if periods else 0.0)
+                for x in xs]
+        return [(float(x), r, self.phi(problem.at(x)[1], r) if r.settled else float("nan"))
+                for x, r in zip(xs, service.evaluate(reqs))]
+
+    def solve(self, service: EvaluationService, problem: Problem) -> Solution | None:
+        lo_b, hi_b = problem.bounds
+        c = problem.centre
+        h = problem.offset or 0.25 * problem.half_width
+        done = self._evaluate(service, problem, [max(c - h, lo_b), min(c + h, hi_b)])
+        while True:
+            ok = sorted((e for e in done if np.isfinite(e[2])), key=lambda e: e[0])
+            pair = next(((a, b) for a, b in zip(ok, ok[1:]) if a[2] == 0.0 or a[2] * b[2] < 0), None)
+            if pair is not None:
+                a, b = pair
+                w = a[2] / (a[2] - b[2])
+                root = a[0] + w * (b[0] - a[0])
+                if abs(b[0] - a[0]) > 4 * h and len(done) < self.max_evals:
+                    # a wide bracket (the prediction was off): bracket again around its root (Phi bends
+                    # across it: the parabola's root; one batch; the certificate wants releases from
+                    # either side at the offset, not from afar)
+                    guess = _parabola_root(ok, a, b, root)
+                    done += self._evaluate(service, problem, [max(guess - h, a[0]), min(guess + h, b[0])])
+                    continue
+                return Solution(root, self.name, [(e[0], e[2]) for e in ok], len(done) - len(ok),
+                                f"bracket, {len(done)} evaluations, root interpolated at w={w:.3f}",
+                                bracket=((a[0], a[1]), (b[0], b[1]), w),
+                                released=[(e[0], e[1]) for e in done])
+            if len(done) >= (3 if problem.unknown == "line" else self.max_evals) or len(ok) < 2:
+                break  # on a line one secant step only: a miss there is cheaper to retry shorter
+            (x0, _, f0), (x1, _, f1) = sorted(ok, key=lambda e: abs(e[2]))[:2]
+            if f1 == f0:
+                break
+            x = x1 - f1 * (x1 - x0) / (f1 - f0)
+            x += math.copysign(h, x - x1)  # aim past the root, so that the next evaluation brackets it
+            if not lo_b <= x <= hi_b or abs(x - c) > 4 * problem.half_width:
+                break
+            done += self._evaluate(service, problem, [x])
+        if problem.unknown == "line":
+            return None
+        sol = HarmonicTargetCorrector(self.harmonics).solve(service, problem)
+        if sol is not None:
+            sol.note = f"no sign change of Phi in {len(done)} bracket evaluations, mesh fallback: {sol.note}"
+        return sol
+
+
 CORRECTORS = {
+    "bracket": BracketCorrector,
     "seed": SeedSurrogateCorrector,
     "harmonic": HarmonicTargetCorrector,
     "release": ReleaseTestCorrector,

@@ -47,6 +47,8 @@ class EvalRequest:
     anchor: Anchor | None = None
     kick: bool = False            # the rig's [kick]: start values, torque pulse or drive (large excitation)
     release: float = 0.0          # after settling, run this many periods open loop (stability probe)
+    release_until: float = 0.0    # > 0: end the release early once A1 has left the held value by this
+                                  # fraction (the motion is gone; later periods add nothing)
     keep_series: bool = False
     start: str = "auto"           # "auto": kick / anchor / cold start as above; "continue": run on from
                                   # the instance's current state (sweeps; never journaled as replayable)
@@ -80,7 +82,9 @@ class EvalResult:
     periods: int
     error: str | None = None
     release_amplitudes: list[float] = field(default_factory=list)
-    release_times: list[float] = field(default_factory=list)
+    release_times: list[float] = field(default_factory=list)      # start of each released period
+    release_lengths: list[float] = field(default_factory=list)    # its length
+    release_start: float = math.nan  # when the control was switched off
     series: dict[str, list[float]] | None = None
     R_mean: float = math.nan      # mean polar radius of the orbit (the harmonic target's zero problem)
     shape: list[float] = field(default_factory=list)
@@ -262,9 +266,12 @@ class Evaluator:
         if req.release > 0 and verdict is not None and verdict.settled:
             try:
                 rel = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, res.A1, res.A0, res.omega, enabled=False)
-                tr, _ = _run(rig, rel, req.release * 2 * math.pi / res.omega, None)
+                res.release_start = rig.fmu.time
+                leave = (res.A1, req.release_until) if req.release_until > 0 else None
+                tr, _ = _run(rig, rel, req.release * 2 * math.pi / res.omega, None, leave=leave)
                 res.release_amplitudes = [p.A1 for p in tr.periods]
                 res.release_times = [p.t0 for p in tr.periods]
+                res.release_lengths = [p.period for p in tr.periods]
             except FMUStepError as e:
                 res.error = f"release probe: {e}"
         res.sim_time = rig.sim_time - self.anchor_sim_time - sim0
@@ -278,8 +285,11 @@ def steps_for(duration: float, dt: float) -> int:
     return int(math.ceil(duration / dt - 1e-9))
 
 
-def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0):
-    """Closed (or open) loop for at most `duration`; stops early when the gate says settled.
+def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0,
+         leave: tuple[float, float] | None = None):
+    """Closed (or open) loop for at most `duration`; stops early when the gate says settled, or,
+    with ``leave = (A_held, fraction)``, after two periods once A1 has moved from A_held by more than
+    that fraction of it.
 
     After each whole period an enabled controller's target follows the measurement (fixed points):
     A0, omega and, for a shape-matched target, the harmonics of the orbit's polar radius.
@@ -308,6 +318,8 @@ def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0
                 verdict = steady_state(tracker.periods, gate)
                 if verdict is not None and verdict.settled:
                     break
+            if leave is not None and len(tracker.periods) >= 2 and abs(st.A1 - leave[0]) > leave[1] * leave[0]:
+                break
         rig.step(u, dt)
     return tracker, verdict
 

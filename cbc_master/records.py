@@ -32,8 +32,8 @@ class PointRecord:
     stability: str                # "stable", "unstable" or "undetermined"
     stability_method: str
     growth_rate: float            # open-loop growth rate released from the point itself [1/s]
-    growth_below: float           # net growth released from the held orbit at target A1 - delta
-    growth_above: float           # ... at target A1 + delta (signs: the orbit's stability)
+    growth_below: float           # release from below the orbit: departure rate d ln|A - A_orbit|/dt [1/s]
+    growth_above: float           # ... from above (> 0: away from the orbit, < 0: towards it)
     certificate_delta: float
     residual: float               # A1_target - A1 at the accepted point
     u_rms: float
@@ -50,6 +50,8 @@ class PointRecord:
     records: dict[str, float] = field(default_factory=dict)
     note: str = ""
     seq: int = 0                  # position along the traced branch (start 0, towards the Hopf point < 0)
+    exponent: float = math.nan    # measured Floquet exponent of the orbit (the releases' departure rate) [1/s]
+    exponent_err: float = math.nan  # its standard error [1/s] (nan: only a bound or nothing measured)
 
     def flat(self) -> dict:
         d = asdict(self)
@@ -98,6 +100,141 @@ def stability_from_certificate(g_below: float, g_above: float, min_rate: float =
     if g_above < 0 < g_below:
         return "stable"
     return "undetermined"
+
+
+@dataclass(frozen=True)
+class Departure:
+    """Where one release went relative to the open-loop orbit it was held next to.
+
+    Why this measure: a released motion always moves the way the control was holding it back, so
+    its direction alone says nothing; what decides stability is whether its distance from the
+    orbit, d = A1 - A_orbit, shrinks or grows. For a hyperbolic orbit |d| ~ |d0| exp(lambda t), so the
+    fitted rate is the orbit's leading Floquet exponent lambda (ln|multiplier| / period)."""
+
+    d0: float          # held amplitude minus the orbit's at the switch-off [angle]
+    rate: float        # d ln|d| / dt [1/s]: > 0 away from the orbit, < 0 towards it (a bound if rate_err is nan)
+    rate_err: float    # its standard error [1/s]
+    verdict: str       # "away", "towards" or "within noise"
+    periods: int = 0   # released periods the verdict rests on
+
+
+NO_DEPARTURE = Departure(math.nan, math.nan, math.nan, "within noise")
+
+
+def departure(res: EvalResult | None, A_orbit: float, noise: float) -> Departure:
+    """Classify a release (held orbit ``res.A1`` switched off at ``res.release_start``) against
+    the orbit amplitude ``A_orbit`` at the same parameter; ``noise`` is the amplitude scatter
+    that cannot be told apart from the orbit [angle]."""
+    if res is None or not res.release_amplitudes or not math.isfinite(res.release_start) \
+            or not (math.isfinite(A_orbit) and math.isfinite(res.A1)):
+        return NO_DEPARTURE
+    floor = 3.0 * max(noise, 1e-12 * max(abs(A_orbit), 1e-300))
+    d0 = res.A1 - A_orbit
+    if abs(d0) <= floor:
+        return Departure(d0, math.nan, math.nan, "within noise")
+    period = 2 * math.pi / res.omega if res.omega > 0 else math.nan
+    lengths = res.release_lengths or [period] * len(res.release_times)
+    t = [t0 + 0.5 * T for t0, T in zip(res.release_times, lengths)]
+    d = [A - A_orbit for A in res.release_amplitudes]
+    # the linear regime: while the departure is small next to the orbit (or not much beyond where it
+    # was held), before the motion runs away to rest or to another cycle
+    limit = max(0.15 * abs(A_orbit), 1.5 * abs(d0))
+    n = next((k for k, dk in enumerate(d) if abs(dk) > limit), len(d))
+    if n == 0:  # left the neighbourhood within the first period
+        return Departure(d0, math.log(limit / abs(d0)) / max(t[0] - res.release_start, 1e-9), math.nan, "away", 1)
+    t, d = t[:n], d[:n]
+    k_end = next((k for k, dk in enumerate(d) if abs(dk) <= floor), len(d))  # leading periods off the orbit
+    if k_end == 0:
+        if all(abs(dk) <= floor for dk in d):  # back on the orbit within the noise at the first period
+            return Departure(d0, math.log(floor / abs(d0)) / max(t[0] - res.release_start, 1e-9), math.nan,
+                             "towards", len(d))
+        return Departure(d0, math.nan, math.nan, "within noise", len(d))
+    ts = np.array([res.release_start] + t[:k_end])
+    ys = np.log(np.abs(np.array([d0] + d[:k_end])))
+    w = np.abs(np.array([d0] + d[:k_end])) / floor * 3.0  # 1 / standard error of ln|d|
+    if len(ts) >= 3:  # the switch-off transient is in the intercept, not the rate
+        ts, ys, w = ts[1:], ys[1:], w[1:]
+    A = np.column_stack([np.ones_like(ts), ts - ts[0]])
+    cov = np.linalg.inv(A.T @ (A * (w**2)[:, None]))
+    coef = cov @ (A.T @ (w**2 * ys))
+    rate = float(coef[1])
+    err = math.sqrt(cov[1, 1])
+    if len(ts) >= 3:
+        resid = ys - A @ coef
+        err = max(err, math.sqrt(float(np.sum(resid**2)) / (len(ts) - 2) / float(np.sum((ts - ts.mean())**2))))
+    if k_end < len(d) and all(abs(x) <= floor for x in d[k_end:]):
+        verdict = "towards"  # decayed into the noise
+    elif rate - 2 * err > 0:
+        verdict = "away"
+    elif rate + 2 * err < 0:
+        verdict = "towards"
+    else:
+        verdict = "within noise"
+    return Departure(d0, rate, err, verdict, k_end)
+
+
+def settling(res: EvalResult | None, noise: float) -> Departure:
+    """Classify a release without knowing where the orbit is: does the released motion come to rest
+    at a level of its own (towards an orbit: it attracts), or keep drifting the way it set off (away)?
+
+    Why a second measure: an orbit that attracts strongly can hardly be held off itself, so its held
+    orbit lies within the uncertainty of where the branch is; released from a larger offset, it
+    settles within a period or two, which the released amplitudes show by themselves, even when
+    they scatter from period to period (full-sliding orbits). Needs three released periods."""
+    if res is None or len(res.release_amplitudes) < 3 or not math.isfinite(res.A1):
+        return NO_DEPARTURE
+    a = np.array(res.release_amplitudes[1:])
+    k = np.arange(len(a))
+    slope, icpt = np.polyfit(k, a, 1)
+    level = float(np.mean(a))
+    scatter = float(np.std(a - (slope * k + icpt)))  # about the trend: a drift is not scatter
+    floor = 3.0 * max(scatter, noise, 1e-12 * abs(res.A1))
+    d0 = res.A1 - level
+    T = float(np.mean(res.release_lengths)) if res.release_lengths else 2 * math.pi / res.omega
+    if abs(d0) <= floor:
+        return Departure(d0, math.nan, math.nan, "within noise", len(a) + 1)
+    drift = float(slope) * len(a)  # change over the released periods
+    if abs(drift) < 0.5 * abs(d0) or abs(drift) <= floor:  # at rest at its own level
+        mu = max(abs(res.release_amplitudes[0] - level), floor / 3.0) / abs(d0)
+        return Departure(d0, math.log(min(mu, 1.0)) / T, math.nan, "towards", len(a) + 1)
+    if np.sign(drift) == -np.sign(d0):  # still moving away from where it was held
+        return Departure(d0, math.nan, math.nan, "away", len(a) + 1)
+    return Departure(d0, math.nan, math.nan, "within noise", len(a) + 1)
+
+
+def stability_from_departures(below: Departure, above: Departure) -> tuple[str, float, float]:
+    """(stability, exponent, its error) from the releases below and above the orbit.
+
+    Both sides away: unstable; both towards: stable; one side within the noise: the other decides
+    (a hyperbolic orbit departs or returns on both sides alike); away on one side and towards on the
+    other is the signature of a fold (semi-stable), undetermined."""
+    sides = [s for s in (below, above) if s.verdict != "within noise"]
+    verdicts = {s.verdict for s in sides}
+    if len(verdicts) != 1:
+        return "undetermined", math.nan, math.nan
+    measured = [s for s in sides if math.isfinite(s.rate_err)]
+    if measured:
+        # the plain mean: an error in where the orbit is taken to be biases the two sides oppositely
+        rates = np.array([s.rate for s in measured])
+        lam = float(np.mean(rates))
+        err = max(math.sqrt(sum(s.rate_err**2 for s in measured)) / len(measured), 0.5 * float(np.ptp(rates)))
+    else:  # only bounds: strongly attracting, back within the noise in one period
+        lam, err = float(max(s.rate for s in sides)), math.nan
+    return ("unstable" if verdicts == {"away"} else "stable"), lam, err
+
+
+def interpolate_result(r0: EvalResult, r1: EvalResult, w: float) -> EvalResult:
+    """The orbit between two held orbits at weight w (0: r0, 1: r1): the root of the zero problem
+    located from a bracket without evaluating it. The residual control is the first harmonic of the
+    interpolated control (its signed components interpolate; its rms does not)."""
+    lin = lambda a, b: (1 - w) * a + w * b  # noqa: E731
+    u_psi, u_rate = lin(r0.u_psi, r1.u_psi), lin(r0.u_rate, r1.u_rate)
+    u1 = math.hypot(u_psi, u_rate)
+    recs = {k: lin(r0.records.get(k, math.nan), r1.records.get(k, math.nan)) for k in r0.records}
+    return EvalResult(r0.settled and r1.settled, lin(r0.A1, r1.A1), lin(r0.A0, r1.A0), lin(r0.omega, r1.omega),
+                      lin(r0.peak, r1.peak), max(r0.spread, r1.spread), u1 / math.sqrt(2.0), u1, u_psi, u_rate,
+                      lin(r0.plant_rms, r1.plant_rms), recs, 0.0, 0.0, min(r0.periods, r1.periods),
+                      R_mean=lin(r0.R_mean, r1.R_mean), top=lin(r0.top, r1.top))
 
 
 def make_point(branch: str, corrector: str, parameter: float, A1_target: float, res: EvalResult,

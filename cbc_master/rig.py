@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 
 from .fmu import PlantFMU
-from .rig_file import MeasureSettings, RigError, RigFile, load_rig_file, parse_rig
+from .rig_file import MeasureSettings, RigError, RigFile, expand_placeholders, load_rig_file, parse_rig
 
 __all__ = ["MeasureSettings", "Rig", "RigConfig", "RigError", "check_rig", "settable_before_initialisation"]
 
@@ -54,6 +54,8 @@ class RigConfig:
         self.file = file
         self.source = source
         path = file.fmu.path
+        if path:  # placeholders ({build}, ...; docs/rig-file.md "Paths"), then relative to the rig file
+            path = expand_placeholders(path, base)
         if path and base is not None and not Path(path).is_absolute():
             path = str((base / path).resolve())
         self.fmu: str | None = path

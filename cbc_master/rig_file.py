@@ -8,7 +8,12 @@ description (names, causality, variability) are in :mod:`cbc_master.rig`.
 from __future__ import annotations
 
 import difflib
+import hashlib
+import importlib.util
 import math
+import os
+import re
+import sys
 import tomllib
 import types
 import typing
@@ -16,19 +21,21 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from annotated_types import Ge, Gt, Le, Lt
-from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, field_validator, model_validator
 
 #: every corrector, with its one-line description (the CLI help lists these)
 CORRECTOR_HELP: dict[str, str] = {
-    "secant": "shape-matched target, secant steps on the zero problem, mesh fallback near folds (default, unbiased)",
+    "bracket": "shape-matched target, two held and released orbits either side of the prediction (one parallel "
+               "batch), root interpolated, the releases certify stability (default; ~2 evaluations per point)",
+    "secant": "shape-matched target, secant steps on the zero problem, mesh fallback near folds (unbiased)",
     "harmonic": "shape-matched target, the seed's 7-node mesh and cubic fit (unbiased, ~2x the cost of secant)",
     "release": "hold, release and fit the open-loop growth rate on a mesh (unbiased, slow)",
     "release-harmonic": "release test from a shape-matched hold (unbiased, slow)",
     "release-bisection": "release test by classification (grows/decays), bisection in the parameter",
     "seed": "the seed's corrector: one-harmonic target, 7-node mesh (biased where orbits are not sinusoidal)",
 }
-CorrectorName = Literal["secant", "harmonic", "release", "release-harmonic", "release-bisection", "seed"]
-DEFAULT_CORRECTOR = "secant"
+CorrectorName = Literal["bracket", "secant", "harmonic", "release", "release-harmonic", "release-bisection", "seed"]
+DEFAULT_CORRECTOR = "bracket"
 
 
 class RigError(ValueError):
@@ -37,6 +44,73 @@ class RigError(ValueError):
     def __init__(self, problems: list[str]):
         super().__init__("rig file problems:\n  - " + "\n  - ".join(problems))
         self.problems = problems
+
+
+# ---- paths and placeholders ---------------------------------------------------------------------------
+#: the placeholders a path or command argument of the rig file may hold (docs/rig-file.md "Paths")
+PLACEHOLDERS: dict[str, str] = {
+    "{python}": "the Python interpreter running the master",
+    "{build}": "the build folder: `build/` of the source tree the rig file is in (the nearest folder above it "
+               "with a `pyproject.toml`); for a rig file inside an installed package (a `site-packages` or "
+               "`dist-packages` folder) or outside any project, a per-user cache folder "
+               "`<cache>/build/<hash of the rig file's folder>` (`<cache>`: `$SHIMMY_CBC_CACHE`, else "
+               "`$XDG_CACHE_HOME/shimmy-cbc`, else `~/.cache/shimmy-cbc`)",
+    "{package:NAME}": "the folder of the installed Python package NAME (found without importing it)",
+}
+_PLACEHOLDER = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)(?::([^{}]*))?\}")
+
+
+def _check_placeholders(value: str) -> str:
+    for m in _PLACEHOLDER.finditer(value):
+        name, arg = m.group(1), m.group(2)
+        if name not in ("python", "build", "package") or (name == "package") != bool(arg):
+            raise ValueError(f"unknown placeholder {m.group(0)} (known: {', '.join(PLACEHOLDERS)})")
+    return value
+
+
+def cache_root() -> Path:
+    """The project's per-user cache folder (the same rule as the FMU's plant cache, docs/fmu-hosts.md)."""
+    env = os.environ.get("SHIMMY_CBC_CACHE")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "shimmy-cbc"
+
+
+def build_folder(rig_dir: str | Path | None = None) -> Path:
+    """What ``{build}`` stands for, for a rig file in ``rig_dir`` (None: the current folder)."""
+    rig_dir = Path(rig_dir if rig_dir is not None else Path.cwd()).resolve()
+    installed = any(part in ("site-packages", "dist-packages") for part in rig_dir.parts)
+    if not installed:
+        for folder in (rig_dir, *rig_dir.parents):
+            if (folder / "pyproject.toml").is_file():
+                return folder / "build"
+    return cache_root() / "build" / hashlib.sha256(str(rig_dir).encode()).hexdigest()[:16]
+
+
+def package_folder(name: str) -> Path:
+    """What ``{package:NAME}`` stands for: the folder of an installed package."""
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or not spec.submodule_search_locations:
+        raise RigError([f"{{package:{name}}}: no installed Python package {name!r}"])
+    return Path(list(spec.submodule_search_locations)[0])
+
+
+def expand_placeholders(value: str, rig_dir: str | Path | None = None) -> str:
+    """``value`` with every placeholder of :data:`PLACEHOLDERS` replaced (rig_dir: the rig file's folder)."""
+    def one(m: re.Match) -> str:
+        name, arg = m.group(1), m.group(2)
+        if name == "python":
+            return sys.executable
+        if name == "build":
+            return str(build_folder(rig_dir))
+        if name == "package" and arg:
+            return str(package_folder(arg))
+        raise RigError([f"unknown placeholder {m.group(0)} (known: {', '.join(PLACEHOLDERS)})"])
+    return _PLACEHOLDER.sub(one, value)
 
 
 def _unit(unit: str, description: str, **kw: Any) -> Any:
@@ -57,7 +131,13 @@ class Section(BaseModel):
 
 
 class FmuSection(Section):
-    path: str | None = _unit("", "plant FMU, relative to the rig file (or give --fmu)", default=None)
+    path: str | None = _unit("", "plant FMU, relative to the rig file, may start with a placeholder such as "
+                                 "`{build}` (or give --fmu)", default=None)
+
+    @field_validator("path")
+    @classmethod
+    def _known_placeholders(cls, v: str | None) -> str | None:
+        return v if v is None else _check_placeholders(v)
 
 
 class Signals(Section):
@@ -150,6 +230,9 @@ class OpenLoop(Section):
     alive: NonNegative = _unit("angle", "below this amplitude the cycle has disappeared", default=0.0)
     bisect: Annotated[int, Ge(0), Le(30)] = _unit("", "bisections of the bracket where the cycle is lost",
                                                   default=3)
+    kicks: list[Finite] = _unit("parameter", "where the upward sweep starts again from a kick (put on the sweep's "
+                                "grid); the chains between run at once with workers. Each must be a parameter "
+                                "where the kick lands on the branch being swept", default_factory=list)
     window: Annotated[int, Ge(2), Le(100)] = _unit("periods", "gate window of open-loop runs", default=8)
     tol_amplitude: Positive = _unit("angle", "gate tolerance on A1 of open-loop runs", default=2e-3)
     tol_omega: Positive = _unit("1", "gate tolerance on omega (relative) of open-loop runs", default=5e-3)
@@ -159,6 +242,9 @@ class OpenLoop(Section):
     def _ordered(self) -> "OpenLoop":
         if not self.down_to <= self.start <= self.up_to:
             raise ValueError(f"start={self.start} must lie in [down_to, up_to] = [{self.down_to}, {self.up_to}]")
+        bad = [k for k in self.kicks if not self.start < k <= self.up_to]
+        if bad:
+            raise ValueError(f"kicks={bad} must lie in (start, up_to] = ({self.start}, {self.up_to}]")
         return self
 
     @property
@@ -192,6 +278,10 @@ class Continuation(Section):
                                         default=0.03)
     certificate_delta_min: Positive = _unit("angle", "smallest release offset", default=1e-3)
     certificate_periods: Positive = _unit("periods", "open-loop periods of each certificate release", default=12.0)
+    certificate_noise: NonNegative = _unit("1", "period-to-period scatter of open-loop orbit amplitudes, fraction "
+                                           "of A1 (what a release cannot be told apart from)", default=1e-4)
+    certificate_stiff: Positive = _unit("1", "target offset, fraction of A1, of the second release of an orbit "
+                                        "whose held orbits stayed within the noise of the branch", default=0.15)
     certificate_min_rate: NonNegative = _unit("1/s", "net release growth rates below this are noise", default=0.0)
     plot: Plot = _unit("", "amplitude axis of bifurcation.png", default_factory=Plot)
 
@@ -230,10 +320,13 @@ class Study(Section):
     """``cbc-master reproduce``: how to build the FMU, the linear boundary, the figures and the report."""
 
     title: str = _unit("", "report title", default="Study")
-    build_command: list[str] = _unit("", "command that builds the FMU ({python}: this interpreter)",
+    build_command: list[str] = _unit("", "command that builds the FMU at `[fmu] path`; run in the rig file's "
+                                         "folder, placeholders expanded (`{python}`, `{build}`, ...)",
                                      default_factory=list)
-    build_inputs: list[str] = _unit("", "files/folders whose change triggers a rebuild", default_factory=list)
-    critical_command: list[str] = _unit("", "command printing JSON {V_cr, omega}: the linear boundary")
+    build_inputs: list[str] = _unit("", "files/folders whose change triggers a rebuild (a folder: its .py, .c "
+                                        "and .h files); placeholders expanded", default_factory=list)
+    critical_command: list[str] = _unit("", "command printing JSON `{\"V_cr\": .., \"omega\": ..}`: the linear "
+                                            "boundary; placeholders expanded")
     angle_scale: Positive = _unit("", "factor from the angle's unit to the report's", default=1.0)
     angle_unit: str = _unit("", "unit label of the report's amplitudes", default="")
     separatrix_parameters: list[Finite] = _unit("parameter", "where the separatrix is bisected",
@@ -250,6 +343,11 @@ class Study(Section):
     notes: list[str] = _unit("", "notes at the end of the report", default_factory=list)
     seed: dict[str, str] = _unit("", "the seed's statements the report compares with", default_factory=dict)
     quick: QuickOverrides | None = _unit("", "coarse settings for --quick", default=None)
+
+    @field_validator("build_command", "build_inputs", "critical_command")
+    @classmethod
+    def _known_placeholders(cls, v: list[str]) -> list[str]:
+        return [_check_placeholders(a) for a in v]
 
     @model_validator(mode="after")
     def _separatrix(self) -> "Study":
@@ -453,5 +551,13 @@ def reference_markdown() -> str:
     return "\n".join(lines)
 
 
-__all__ = ["CORRECTOR_HELP", "DEFAULT_CORRECTOR", "RigError", "RigFile", "MeasureSettings", "parse_rig",
-           "load_rig_file", "reference_markdown"]
+def placeholders_markdown() -> str:
+    """The placeholder table of docs/rig-file.md (kept in step by a test, like the key reference)."""
+    lines = ["| placeholder | stands for |", "|---|---|"]
+    lines += [f"| `{k}` | {v} |" for k, v in PLACEHOLDERS.items()]
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["CORRECTOR_HELP", "DEFAULT_CORRECTOR", "PLACEHOLDERS", "RigError", "RigFile", "MeasureSettings",
+           "build_folder", "cache_root", "expand_placeholders", "package_folder", "parse_rig", "load_rig_file",
+           "placeholders_markdown", "reference_markdown"]

@@ -43,7 +43,8 @@ def run_sweep(service: EvaluationService, journal: Journal, progress: Callable[[
                 done.get("failure"))
     ol = service.cfg.openloop
     c0 = service.cost.copy()
-    sw = open_loop_sweep(service, ol.start, ol.step, ol.down_to, ol.up_to, ol.alive, ol.bisect, progress=progress)
+    sw = open_loop_sweep(service, ol.start, ol.step, ol.down_to, ol.up_to, ol.alive, ol.bisect, progress=progress,
+                         kicks=tuple(ol.kicks))
     dc = service.cost - c0
     journal.append({"kind": "sweep", "points": [asdict(p) for p in sw.points], "lost": sw.lost_between,
                     "cost": {"evaluations": dc.evaluations, "sim_time": dc.sim_time, "restarts": dc.restarts},

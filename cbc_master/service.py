@@ -7,6 +7,7 @@ FMU instance, created on first use.
 """
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import os
 import threading
@@ -47,6 +48,32 @@ def _evaluate_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, re
     return _evaluator(cfg, fmu_path, unzip_dir).evaluate(req).to_dict()
 
 
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+
+
+def _shared_pool(workers: int) -> ProcessPoolExecutor:
+    """One pool of worker processes per size and process, kept for the next service (a study runs a
+    trace and then its cross-checks: starting workers costs seconds each time); closed at exit.
+    Workers keep their FMU instances between services of the same rig and FMU."""
+    pool = _POOLS.get(workers)
+    if pool is None or getattr(pool, "_broken", False):
+        pool = _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                                     initializer=_watch_parent, initargs=(os.getpid(),))
+    return pool
+
+
+@atexit.register
+def _close_pools() -> None:
+    for pool in _POOLS.values():
+        pool.shutdown(wait=True, cancel_futures=True)
+    _POOLS.clear()
+
+
+def _chain_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, fn, args: tuple):
+    runner = LocalRunner(_evaluator(cfg, fmu_path, unzip_dir), cfg)
+    return fn(runner, *args), runner.cost
+
+
 @dataclass
 class Cost:
     """Plant evaluations and simulated seconds the algorithm used (journal hits included, so a
@@ -64,6 +91,31 @@ class Cost:
 
     def copy(self) -> "Cost":
         return Cost(**asdict(self))
+
+
+class LocalRunner:
+    """What a chain of state-dependent runs needs (evaluate, rig, cfg, cost) on one FMU instance,
+    here or in a worker: such a chain starts from a kick, so it gives the same results wherever it
+    runs, and several chains can run at once."""
+
+    def __init__(self, evaluator: Evaluator, cfg: RigConfig):
+        self._ev, self.cfg, self.cost = evaluator, cfg, Cost()
+
+    @property
+    def rig(self) -> Rig:
+        return self._ev.rig
+
+    def evaluate(self, requests: list[EvalRequest]) -> list[EvalResult]:
+        out = []
+        for req in requests:
+            w0 = time.perf_counter()
+            res = self._ev.evaluate(req)
+            self.cost.evaluations += 1
+            self.cost.sim_time += res.sim_time
+            self.cost.restarts += res.restarts
+            self.cost.wall_time += time.perf_counter() - w0
+            out.append(res)
+        return out
 
 
 class EvaluationService:
@@ -93,8 +145,7 @@ class EvaluationService:
             if not self._local.rig.supports_snapshots:
                 raise RuntimeError("parallel evaluation needs an FMU with state snapshots (canGetAndSetFMUstate); "
                                    "without them evaluations run on from each other and depend on their order")
-            self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_watch_parent,
-                                             initargs=(os.getpid(),))
+            self._pool = _shared_pool(workers)
 
     @property
     def rig(self) -> Rig:
@@ -137,6 +188,29 @@ class EvaluationService:
         self.cost.wall_time += time.perf_counter() - w0
         return out  # type: ignore[return-value]
 
+    def run_chains(self, fn, arglist: list[tuple]) -> list:
+        """fn(runner, *args) for each args, on the workers at once when there are any (else here, in
+        order); returns the results in order and adds the chains' costs to this service's."""
+        w0 = time.perf_counter()
+        if self._pool is not None:
+            futs = [self._pool.submit(_chain_in_worker, self.cfg, self.fmu_path, self.unzip_dir, fn, a) for a in arglist]
+            done = [f.result() for f in futs]
+        elif self._client is not None:
+            futs = [self._client.submit(_chain_in_worker, self.cfg, self.fmu_path, self.unzip_dir, fn, a, pure=False)
+                    for a in arglist]
+            done = [f.result() for f in futs]
+        else:
+            done = []
+            for a in arglist:
+                runner = LocalRunner(self._local, self.cfg)
+                done.append((fn(runner, *a), runner.cost))
+        for _, c in done:
+            self.cost.evaluations += c.evaluations
+            self.cost.sim_time += c.sim_time
+            self.cost.restarts += c.restarts
+        self.cost.wall_time += time.perf_counter() - w0
+        return [r for r, _ in done]
+
     def _count(self, req: EvalRequest, r: EvalResult) -> EvalResult:
         """Count an evaluation (computed or replayed). Its warm-start anchor run is counted once, the
         first time a request names it, whichever process computed it: so serial, parallel and resumed
@@ -159,7 +233,6 @@ class EvaluationService:
             self.on_result(req, r)
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
+        self._pool = None  # the pool is shared by the services of this process (see _shared_pool)
         if self._client is not None:
             self._client.close()

@@ -24,16 +24,26 @@ from .journal import Journal
 from .plots import draw_branch, orbit_figure, plt
 from .records import PointRecord, read_branch, write_branch
 from .rig import RigConfig, RigError
+from .rig_file import expand_placeholders
 from .run import run_trace, stderr_progress
 from .service import EvaluationService
 
 
 def _resolve(cfg: RigConfig, arg: str) -> str:
+    """A command argument or input path of the rig file: placeholders expanded (docs/rig-file.md "Paths"),
+    then a path-like argument made absolute relative to the rig file's folder."""
     base = Path(cfg.source).parent
     if arg == "{python}":
         return sys.executable
+    arg = expand_placeholders(arg, base)
+    if Path(arg).is_absolute():
+        return arg  # (not resolved: {python} may be a venv's symlink)
     p = base / arg
     return str(p.resolve()) if (arg.startswith(".") or "/" in arg) and not arg.startswith("-") else arg
+
+
+#: the files of a folder in build_inputs that count as sources
+SOURCE_SUFFIXES = (".py", ".c", ".h")
 
 
 def ensure_fmu(cfg: RigConfig, progress: Callable[[str], None]) -> Path:
@@ -41,7 +51,9 @@ def ensure_fmu(cfg: RigConfig, progress: Callable[[str], None]) -> Path:
     st = cfg.study
     fmu = Path(cfg.fmu)
     inputs = [Path(_resolve(cfg, s)) for s in st.build_inputs]
-    newest = max((f.stat().st_mtime for p in inputs for f in ([p] if p.is_file() else p.rglob("*.py"))),
+    newest = max((f.stat().st_mtime for p in inputs
+                  for f in ([p] if p.is_file() else (g for g in p.rglob("*") if g.suffix in SOURCE_SUFFIXES
+                                                     and "__pycache__" not in g.parts))),
                  default=0.0)
     if fmu.exists() and fmu.stat().st_mtime >= newest:
         return fmu
@@ -59,26 +71,29 @@ def linear_boundary(cfg: RigConfig) -> dict:
     return json.loads(out)
 
 
-def separatrix(service: EvaluationService, parameter: float, start_name: str, lo: float, hi: float,
-               stable_A1: float, duration: float, bisections: int) -> dict:
-    """Bisect the initial value `start_name` between a run that decays and one that reaches the
-    stable cycle (the seed's experiment, Sect. 4.2)."""
+def separatrices(service: EvaluationService, cases: list[tuple[float, float]], start_name: str, lo: float,
+                 hi: float, duration: float, bisections: int) -> list[dict]:
+    """At each (parameter, stable A1) of `cases`, bisect the initial value `start_name` between a run
+    that decays and one that reaches the stable cycle (the seed's experiment, Sect. 4.2).
+
+    Every run is a cold start from its start values, so the bisections of all cases advance
+    together, one batch per round (parallel with workers; journaled, so a resumed study replays)."""
     gate = (4, 1e-9, 1e-9, duration)  # never 'settled': run the full duration, judge the end
 
-    def grows(w: float) -> bool:
-        r = service.evaluate([EvalRequest(parameter, 0.0, 0.0, 1.0, control=False, gate=gate,
-                                          start="continue", start_values=((start_name, w),))])[0]
-        return r.periods > 0 and r.A1 > 0.5 * stable_A1
+    def grows(pairs: list[tuple[float, float, float]]) -> list[bool]:
+        reqs = [EvalRequest(p, 0.0, 0.0, 1.0, control=False, gate=gate, start_values=((start_name, w),))
+                for p, _, w in pairs]
+        return [r.periods > 0 and r.A1 > 0.5 * A_s for (_, A_s, _), r in zip(pairs, service.evaluate(reqs))]
 
-    if grows(lo) or not grows(hi):
-        return {"parameter": parameter, "lo": lo, "hi": hi, "bracketed": False}
+    ends = grows([(p, A_s, w) for p, A_s in cases for w in (lo, hi)])
+    state = [{"parameter": p, "lo": lo, "hi": hi, "bracketed": not g_lo and g_hi}
+             for (p, _), g_lo, g_hi in zip(cases, ends[0::2], ends[1::2])]
+    live = [(st, A_s) for st, (_, A_s) in zip(state, cases) if st["bracketed"]]
     for _ in range(bisections):
-        mid = 0.5 * (lo + hi)
-        if grows(mid):
-            hi = mid
-        else:
-            lo = mid
-    return {"parameter": parameter, "lo": lo, "hi": hi, "bracketed": True}
+        mids = [0.5 * (st["lo"] + st["hi"]) for st, _ in live]
+        for (st, _), mid, g in zip(live, mids, grows([(st["parameter"], A_s, m) for (st, A_s), m in zip(live, mids)])):
+            st["hi" if g else "lo"] = mid
+    return state
 
 
 def extrapolate_to_zero_amplitude(A: list[float], V: list[float]) -> tuple[float, float]:
@@ -139,27 +154,26 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
 
     # ---- separatrix cross-check and orbits, on the local rig --------------------------------------
     journal = Journal(out / "study-journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"))
-    service = EvaluationService(cfg, fmu, journal)
+    service = EvaluationService(cfg, fmu, journal, workers=workers)
     stable = [p for p in points if p.branch == "stable-openloop"]
     unstable = _unstable_side(points)
-    sep = []
-    for V in st.separatrix_parameters:
-        A_s = _interp(stable, V, "A1")
-        if not math.isfinite(A_s):
-            continue
-        lo, hi = st.separatrix_range
-        r = separatrix(service, V, st.separatrix_start, lo, hi, A_s, st.separatrix_time, st.separatrix_bisections)
+    cases = [(V, _interp(stable, V, "A1")) for V in st.separatrix_parameters]
+    cases = [(V, A_s) for V, A_s in cases if math.isfinite(A_s)]
+    lo, hi = st.separatrix_range
+    sep = separatrices(service, cases, st.separatrix_start, lo, hi, st.separatrix_time, st.separatrix_bisections)
+    for r in sep:
+        V = r["parameter"]
         r["cbc_A1"] = _interp(unstable, V, "A1")
         r["cbc_rate_amplitude"] = _interp(unstable, V, "A1") * _interp(unstable, V, "omega")
-        sep.append(r)
         progress(f"separatrix at {cfg.parameter}={V}: initial {st.separatrix_start} in "
                  f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
     orbits = []
     K = make_corrector(cfg.continuation.corrector).harmonics  # hold as the trace did
+    wanted = []
     for label, V, kind in st.orbits:
         if kind == "stable":
             req = EvalRequest(float(V), 0.0, 0.0, 1.0, control=False, kick=True, keep_series=True,
-                              gate=(8, 2e-3, 5e-3, 60.0), start="continue")
+                              gate=(8, 2e-3, 5e-3, 60.0))
             caption = f"stable, open loop, {cfg.parameter}={V}"
         else:
             near = min(unstable, key=lambda p: abs(p.parameter - V), default=None)
@@ -167,7 +181,8 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
                 continue
             req = EvalRequest(near.parameter, near.A1_target, near.A0, near.omega, keep_series=True, harmonics=K)
             caption = f"unstable, CBC, {cfg.parameter}={near.parameter:.4g}"
-        r = service.evaluate([req])[0]
+        wanted.append((label, caption, req))
+    for (label, caption, _), r in zip(wanted, service.evaluate([w[2] for w in wanted])):  # one batch
         if r.series:
             orbits.append((label, r.series, caption, r))
     service.close()

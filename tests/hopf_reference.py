@@ -74,3 +74,20 @@ def fold() -> float:
         return -r.fun
 
     return brentq(height, -1.6, -0.6, xtol=1e-9)
+
+
+def floquet_exponent(mu: float, which: int = 0) -> float:
+    """Nontrivial Floquet exponent ln|P'(v0)| / T of cycle `which` (0: smallest) at mu [1/s].
+
+    P is the return map of the section x = 0, v > 0; for a planar flow its derivative at the fixed
+    point is the cycle's nontrivial multiplier (central difference, step 1e-5 of v0)."""
+    grid = np.linspace(0.05, 14.0, 80)
+    g = [return_gap(v, mu) for v in grid]
+    roots = [brentq(return_gap, a, b, args=(mu,), xtol=1e-12)
+             for a, b, ga, gb in zip(grid[:-1], grid[1:], g[:-1], g[1:])
+             if np.isfinite(ga) and np.isfinite(gb) and ga * gb < 0]
+    v = roots[which]
+    h = 1e-5
+    dP = 1.0 + (return_gap(v + h, mu) - return_gap(v - h, mu)) / (2 * h)
+    T = _orbit(v, mu)[2]
+    return math.log(abs(dP)) / T

@@ -28,7 +28,7 @@ def traced(request, c_oscillator_fmus, tmp_path_factory):
 def test_the_parameter_path_is_the_one_the_fmu_allows(traced):
     kind, doc = traced
     meta = doc["meta"]
-    assert meta["corrector"] == "secant"  # the default: unbiased
+    assert meta["corrector"] == "bracket"  # the default: unbiased
     assert meta["parameter_path"].startswith(kind)
     assert (meta["restarts"] > 0) == (kind == "fixed")
 

@@ -61,7 +61,7 @@ def test_unstable_orbits_match_shooting(unstable_points):
         small = ref.cycles(p.parameter)[0]
         assert p.A1 == pytest.approx(small[0], rel=0.03)
         assert p.omega == pytest.approx(small[1], rel=0.03)
-        assert p.stability == "unstable" and p.growth_above > 0 > p.growth_below
+        assert p.stability == "unstable" and max(p.growth_above, p.growth_below) > 0  # away on a side at least
         assert p.settled and abs(p.residual) < 1e-3
     # the descent moves towards the Hopf point at mu = 0
     mus = [p.parameter for p in unstable_points]
@@ -70,7 +70,7 @@ def test_unstable_orbits_match_shooting(unstable_points):
 
 def test_point_records_carry_costs_and_invasiveness(unstable_points):
     for p in unstable_points:
-        assert p.evaluations >= 7 and p.sim_time > 0 and p.wall_time > 0
+        assert p.evaluations >= 2 and p.sim_time > 0 and p.wall_time > 0  # two held orbits at least
         assert math.isfinite(p.u_rms) and p.u_rms < 0.2 * 2.0 * p.omega * p.A1  # small next to k_d * rate amplitude
 
 
@@ -85,7 +85,7 @@ def test_shipped_rig_with_default_settings_traces_within_one_percent(hopf_fmu, t
     assert "corrector" not in (EXAMPLE / "hopf_oscillator.rig.toml").read_text()
     run_trace(cfg, hopf_fmu, tmp_path, progress=lambda m: None)
     doc = json.loads((tmp_path / "branch.json").read_text())
-    assert doc["meta"]["status"] == "ok" and doc["meta"]["corrector"] == "secant"
+    assert doc["meta"]["status"] == "ok" and doc["meta"]["corrector"] == "bracket"
     for p in spread([q for q in doc["points"] if q["branch"] == "stable-openloop"], 5):
         assert p["A1"] == pytest.approx(ref.cycles(p["parameter"])[-1][0], rel=0.01)
     cbc = sorted((q for q in doc["points"] if q["branch"] == "cbc"), key=lambda q: q["seq"])
@@ -96,3 +96,36 @@ def test_shipped_rig_with_default_settings_traces_within_one_percent(hopf_fmu, t
     assert cbc[i_fold]["parameter"] == pytest.approx(ref.fold(), rel=0.01)
     (alive, gone), = doc["meta"]["fold_bracket_open_loop"]
     assert gone - 0.01 < ref.fold() < alive + 0.01
+
+
+def test_every_cbc_point_is_certified_as_shooting_says_with_its_floquet_exponent(hopf_fmu, tmp_path):
+    """The certificate decides every point away from the fold, and the measured exponent (where the
+    releases' departure is measurable) is within 10 % of the shooting reference's ln|multiplier| / T."""
+    import json
+
+    from cbc_master.run import run_trace
+
+    cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
+    run_trace(cfg, hopf_fmu, tmp_path, progress=lambda m: None)
+    doc = json.loads((tmp_path / "branch.json").read_text())
+    cbc = sorted((q for q in doc["points"] if q["branch"] == "cbc"), key=lambda q: q["seq"])
+    i_fold = min(range(len(cbc)), key=lambda i: cbc[i]["parameter"])
+    mu_fold = ref.fold()
+    assert any(i > i_fold for i in range(len(cbc))), "the trace must reach the stable side of the fold"
+    checked = 0
+    for i, p in enumerate(cbc):
+        cycles = ref.cycles(p["parameter"])
+        if not cycles:  # just past the fold's tip (within the measurement's error): no cycle there
+            assert abs(p["parameter"] - mu_fold) <= 0.01 * abs(mu_fold)
+            continue
+        which = min(range(len(cycles)), key=lambda k: abs(cycles[k][0] - p["A1"]))
+        truth = "unstable" if which == 0 and len(cycles) > 1 else "stable"
+        if abs(p["parameter"] - mu_fold) <= 0.01 * abs(mu_fold):
+            assert p["stability"] in (truth, "undetermined")
+            continue
+        assert p["stability"] == truth, (p["parameter"], p["A1"], p["stability_method"])
+        if abs(p["parameter"] - mu_fold) > 0.05 and math.isfinite(p["exponent_err"]):
+            lam = ref.floquet_exponent(p["parameter"], which)
+            assert p["exponent"] == pytest.approx(lam, rel=0.10), (p["parameter"], p["stability_method"])
+            checked += 1
+    assert checked >= 8

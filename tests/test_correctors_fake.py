@@ -54,7 +54,8 @@ def problem(unknown: str, centre: float) -> Problem:
 
 # name -> (tolerance on the unknown, most evaluations)
 CONTRACT = {"seed": (1e-9, 7), "harmonic": (1e-9, 7), "release": (1e-6, 5), "release-harmonic": (1e-6, 5),
-            "secant": (2e-5 / 0.8 * 1.01, 6), "release-bisection": (0.1 / 2**9 * 1.01, 11)}
+            "secant": (2e-5 / 0.8 * 1.01, 6), "release-bisection": (0.1 / 2**9 * 1.01, 11),
+            "bracket": (1e-5, 4)}
 
 
 @pytest.mark.parametrize("name", sorted(CORRECTORS))

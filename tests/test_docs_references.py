@@ -20,7 +20,7 @@ MODEL_MD = ROOT / "docs" / "model.md"
 THIS = Path(__file__).resolve()
 
 #: folders never scanned: generated output, caches, VCS and tool folders
-SKIP_DIRS = {"build", "dist", "__pycache__", ".git", ".pytest_cache", ".mypy_cache", ".ruff_cache", ".venv",
+SKIP_DIRS = {"build", "dist", "site", "__pycache__", ".git", ".pytest_cache", ".mypy_cache", ".ruff_cache", ".venv",
              "venv", "node_modules"}
 
 #: the external folder's name, assembled so that this file does not mention it itself

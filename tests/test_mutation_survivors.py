@@ -380,7 +380,7 @@ def test_a_small_trace_finds_both_branches_where_shooting_puts_them(traced):
     assert len(cbc) >= 2
     for p in cbc:
         A1, omega = shooting(p["parameter"], stable=False)
-        assert p["stability"] == "unstable" and p["growth_above"] > 0 > p["growth_below"]
+        assert p["stability"] == "unstable" and p["growth_above"] > 0 and p["growth_below"] > 0  # away on both sides
         assert p["A1"] == pytest.approx(A1, rel=0.01) and p["omega"] == pytest.approx(omega, rel=0.01)
         assert p["residual"] == pytest.approx(p["A1_target"] - p["A1"], abs=1e-12)
         assert p["evaluations"] >= 1 and p["sim_time"] > 0
@@ -427,7 +427,7 @@ def test_resume_refuses_another_rig_and_names_the_difference(traced, tmp_path):
     with pytest.raises(RigError) as e:
         run_trace(RigConfig.from_toml(rig), RigConfig.from_toml(rig).fmu, out, resume=True,
                   corrector=make_corrector("seed"), progress=lambda m: None)
-    assert "corrector: journal 'secant', now 'seed-surrogate'" in str(e.value) and "rig setting" not in str(e.value)
+    assert "corrector: journal 'bracket', now 'seed-surrogate'" in str(e.value) and "rig setting" not in str(e.value)
 
 
 def test_trace_exit_codes(traced, hopf_fmu, tmp_path, capsys):

@@ -9,7 +9,8 @@ from fmpy.model_description import ScalarVariable
 
 from cbc_master.fmu import PlantFMU
 from cbc_master.rig import RigConfig, RigError, check_rig, settable_before_initialisation
-from cbc_master.rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR, reference_markdown
+from cbc_master.rig_file import (CORRECTOR_HELP, DEFAULT_CORRECTOR, build_folder, expand_placeholders,
+                                 placeholders_markdown, reference_markdown)
 
 from conftest import EXAMPLE, ROOT
 
@@ -55,7 +56,7 @@ def test_corrector_names_are_checked_and_the_default_is_unbiased():
     refused(lambda d: d["continuation"].update(corrector="sead"), "[continuation] corrector")
     doc = copy.deepcopy(TYRE)
     del doc["continuation"]["corrector"]
-    assert RigConfig.from_dict(doc).continuation.corrector == DEFAULT_CORRECTOR == "secant"
+    assert RigConfig.from_dict(doc).continuation.corrector == DEFAULT_CORRECTOR == "bracket"
     assert DEFAULT_CORRECTOR not in ("seed",)  # the seed's one-harmonic target is biased on non-sinusoidal orbits
 
 
@@ -72,7 +73,7 @@ def test_cli_help_lists_every_corrector(capsys):
 def test_fingerprint_is_by_content_not_path(tmp_path):
     a = ROOT / "fmu_src" / "tyre_caster.rig.toml"
     b = tmp_path / "copy.toml"
-    b.write_text(a.read_text().replace('"../build/TyreCaster.fmu"', f'"{ROOT / "build" / "TyreCaster.fmu"}"'))
+    b.write_text(a.read_text().replace('"{build}/TyreCaster.fmu"', f'"{ROOT / "build" / "TyreCaster.fmu"}"'))
     assert RigConfig.from_toml(a).fingerprint() != ""
     doc = copy.deepcopy(TYRE)
     doc["continuation"]["A1_step"] = 0.031
@@ -83,6 +84,57 @@ def test_fingerprint_is_by_content_not_path(tmp_path):
 def test_docs_rig_file_is_in_step_with_the_models():
     text = (ROOT / "docs" / "rig-file.md").read_text()
     assert reference_markdown() in text, "regenerate docs/rig-file.md from cbc_master.rig_file.reference_markdown()"
+    assert placeholders_markdown() in text, "regenerate the placeholder table from placeholders_markdown()"
+
+
+# ---- paths and placeholders (docs/rig-file.md "Paths and placeholders") ----------------------------
+def test_the_tyre_rig_builds_into_the_checkouts_build_folder():
+    cfg = RigConfig.from_toml(ROOT / "fmu_src" / "tyre_caster.rig.toml")
+    assert Path(cfg.fmu) == ROOT / "build" / "TyreCaster.fmu"
+    assert build_folder(ROOT / "fmu_src") == ROOT / "build" == build_folder(ROOT)
+    from cbc_master.study import _resolve
+
+    cmd = [_resolve(cfg, a) for a in cfg.study.build_command]
+    assert cmd[1:4] == ["-m", "shimmy_fmu", "build-fmu"] and Path(cmd[-1]) == ROOT / "build"
+    inputs = {Path(_resolve(cfg, a)) for a in cfg.study.build_inputs}
+    assert inputs == {ROOT / "fmu_src" / "tyre_caster", ROOT / "fmu_src"}  # the editable install's folders
+
+
+def test_an_installed_rig_file_builds_into_a_per_user_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHIMMY_CBC_CACHE", str(tmp_path / "cache"))
+    site = tmp_path / "venv" / "lib" / "python3.11" / "site-packages" / "shimmy_fmu"
+    (tmp_path / "venv" / "pyproject.toml").parent.mkdir(parents=True)
+    (tmp_path / "venv" / "pyproject.toml").write_text("")  # a venv inside a project stays 'installed'
+    site.mkdir(parents=True)
+    got = build_folder(site)
+    assert got.parent == tmp_path / "cache" / "build" and len(got.name) == 16
+    assert build_folder(site) == got != build_folder(site.parent / "other")  # one folder per rig folder
+    rig = site / "tyre_caster.rig.toml"
+    rig.write_text((ROOT / "fmu_src" / "tyre_caster.rig.toml").read_text())
+    assert Path(RigConfig.from_toml(rig).fmu) == got / "TyreCaster.fmu"
+    loose = tmp_path / "loose"  # a rig file outside any project: the cache too
+    loose.mkdir()
+    assert build_folder(loose).parent == tmp_path / "cache" / "build"
+
+
+def test_placeholders_expand_and_unknown_ones_are_refused():
+    import sys
+
+    assert expand_placeholders("{python}") == sys.executable
+    assert expand_placeholders("{package:tyre_caster}/x.py") == str(ROOT / "fmu_src" / "tyre_caster" / "x.py")
+    with pytest.raises(RigError, match="no installed Python package"):
+        expand_placeholders("{package:no_such_package_xyz}")
+    refused(lambda d: d["fmu"].update(path="{biuld}/TyreCaster.fmu"), "[fmu] path", "unknown placeholder {biuld}")
+    refused(lambda d: d["study"].update(build_command=["{python}", "{out}"]), "unknown placeholder {out}")
+    refused(lambda d: d["study"].update(build_inputs=["{package}"]), "unknown placeholder {package}")
+
+
+def test_reproduce_defaults_to_the_packaged_tyre_rig_file(tmp_path, monkeypatch):
+    from cbc_master.cli import default_rig
+
+    assert default_rig() == "fmu_src/tyre_caster.rig.toml"  # (the suite runs in the checkout)
+    monkeypatch.chdir(tmp_path)
+    assert Path(default_rig()) == ROOT / "fmu_src" / "tyre_caster.rig.toml"
 
 
 def test_start_values_follow_the_fmi_table(hopf_fmu):
