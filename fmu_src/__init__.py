@@ -5,7 +5,7 @@ What it holds, installed or in a checkout:
 * :mod:`shimmy_fmu.builder`: the FMU builder (``tyre-caster build-fmu --out DIR``, ``python build_fmu.py``);
 * ``shimmy_tyrecaster_slave.py``: the pythonfmu wrapper, shipped as a file (it is only ever imported
   inside the FMU, next to the bundled plant);
-* ``fmu_shim/``: the C source of the FMI forwarding shim, compiled by the builder;
+* ``fmu_shim/``: the C source of the FMI shim (it runs the Python slave through the Python C API), compiled by the builder;
 * ``tyre_caster.rig.toml``: the rig file of the tyre FMU (the default of ``cbc-master reproduce``);
 * :mod:`shimmy_fmu.examples`: the example plants of ``docs/examples/`` (sources, rig files, prebuilt FMUs).
 

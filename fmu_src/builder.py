@@ -14,10 +14,10 @@ Layout of the FMU (docs/fmu-hosts.md explains why):
 * ``resources/shimmy_tyrecaster_entry.py``: pythonfmu's entry script, a stub importing the wrapper
   (pythonfmu re-executes its entry script at every instantiation, so it must define nothing);
 * ``resources/shimmy_tyrecaster_slave.py``: the wrapper (fmu_src/shimmy_tyrecaster_slave.py);
-* ``binaries/linux64/TyreCaster.so``: our FMI forwarding shim (fmu_src/fmu_shim/shim.c, compiled
-  here with the system ``cc``), which loads Python and ``TyreCaster_pythonfmu.so`` (pythonfmu's
-  binary); ``resources/shimmy_python.txt`` records the Python that built the FMU. Without ``cc``
-  (or with ``--no-shim``) pythonfmu's binary is shipped as is, with its known limitations.
+* ``binaries/linux64/TyreCaster.so``: our FMI shim (fmu_src/fmu_shim/shim.c, compiled here with the
+  system ``cc``), which loads Python and runs the slave through the Python C API (pythonfmu's C++
+  binary is not shipped); ``resources/shimmy_python.txt`` records the Python that built the FMU.
+  Without ``cc`` (or with ``--no-shim``) pythonfmu's binary is shipped as is, with its known limitations.
 
 This module imports nothing of its own package (``build_fmu.py`` loads it by file path), and finds its
 sources next to itself: the slave and the shim in this folder, the plant in ``tyre_caster/`` below it
@@ -118,7 +118,7 @@ def python_record() -> str:
 
 
 def compile_shim(out: Path, guid: str) -> bytes:
-    """Compile the forwarding shim with the system C compiler."""
+    """Compile the FMI shim with the system C compiler."""
     cc = shutil.which(os.environ.get("CC", "cc"))
     if cc is None:
         raise FileNotFoundError("no C compiler (cc) on PATH")
