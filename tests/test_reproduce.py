@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,6 +51,17 @@ def test_branches_are_consistent(quick):
     # past the fold the trace is on the stable branch
     beyond = cbc[i_fold + 1:]
     assert beyond and all(p["parameter"] > fold["parameter"] for p in beyond)
+    # the certificate decides every point further than 1 % from the fold: unstable towards the Hopf
+    # point; stable past the fold, where the open-loop runs settle on the same orbits
+    Vs, As = [s["parameter"] for s in stable], [s["A1"] for s in stable]
+    for i, p in enumerate(cbc):
+        if abs(p["parameter"] / fold["parameter"] - 1) <= 0.01:
+            continue
+        if i <= i_fold:
+            assert p["stability"] == "unstable", p["stability_method"]
+        else:
+            assert p["stability"] == "stable", p["stability_method"]
+            assert abs(p["A1"] / np.interp(p["parameter"], Vs, As) - 1) < 0.01
 
 
 def test_report_states_the_command_and_commit(quick):
