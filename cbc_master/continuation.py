@@ -453,6 +453,27 @@ def _geometric_offset(history: list[PointRecord], sp: float, sA: float, delta: f
     return delta * abs(tp) / math.hypot(tp, tA) / sA
 
 
+def _fold_tip(service: EvaluationService, a: PointRecord, b: PointRecord, anchor: Anchor, corrector: Corrector,
+              bounds: tuple[float, float], c0: Cost, progress: Progress) -> PointRecord | None:
+    """One more point where the branch turned between a and b (the parameter went one way, then
+    the other): the parameter at the target amplitude between theirs, bracketed from the smaller of
+    their parameters. Why: a pseudo-arclength step passes the tip of a sharp fold (the tyre's
+    full-sliding corner) rather than landing on it; this locates the fold for a few evaluations.
+    None if there is no root there (the mid amplitude is beyond the tip)."""
+    A_mid = 0.5 * (a.A1_target + b.A1_target)
+    p_min = min(a.parameter, b.parameter)
+    width = max(abs(b.parameter - a.parameter), 1e-3 * abs(p_min) + 1e-9)
+    prob = Problem("parameter", p_min, A_mid, width, a.A0, a.omega, anchor, bounds, corrector.harmonics,
+                   offset=0.25 * width, release=service.cfg.continuation.certificate_periods)
+    sol = corrector.solve(service, prob)
+    if sol is None:
+        progress("fold tip: no root between the two points where the parameter turned")
+        return None
+    tip, _ = _accept(service, prob, sol, [a], corrector, anchor, 0.0, c0, "fold tip, " + sol.note)
+    progress(f"fold tip: {service.cfg.parameter}={tip.parameter:.5g} A1={tip.A1:.5g} ({tip.evaluations} evaluations)")
+    return tip
+
+
 def trace(service: EvaluationService, start: list[PointRecord], direction: int, A1_step: float, A1_min: float,
           A1_max: float, half_width: float, anchor_time: float, corrector: Corrector | None = None,
           release_periods: float = 6.0, max_points: int = 60, on_point: Callable[[PointRecord], None] | None = None,
@@ -532,13 +553,20 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
                  f"{pt.stability} (exponent {pt.exponent:+.3g} 1/s; {pt.evaluations} evaluations, "
                  f"{pt.sim_time:.0f} s simulated)"
                  + (f"; {sol.note}" if "fallback" in sol.note else ""))
-        if len(pts) >= 2 and (pt.parameter - pts[-1].parameter) * (pts[-1].parameter - pts[-2].parameter) < 0:
-            progress(f"the parameter turned: fold near {service.cfg.parameter}={pts[-1].parameter:.5g}")
-            after_fold = max(after_fold, 1)
-        elif after_fold:
-            after_fold += 1
         if prob.unknown == "line" and sol.bracket is not None and pt.certificate_delta > 0:
             reach = pt.certificate_delta / max(abs(x - sol.value) for x, _ in sol.released)
+        turned = len(pts) >= 2 and (pt.parameter - pts[-1].parameter) * (pts[-1].parameter - pts[-2].parameter) < 0
+        if turned:
+            progress(f"the parameter turned: fold near {service.cfg.parameter}={pts[-1].parameter:.5g}")
+            after_fold = max(after_fold, 1)
+            tip = _fold_tip(service, pts[-1], pt, anchor, corrector, (lo, hi), service.cost.copy(), progress)
+            if tip is not None:
+                pts.append(tip)
+                new.append(tip)
+                if on_point:
+                    on_point(tip)
+        elif after_fold:
+            after_fold += 1
         pts.append(pt)
         new.append(pt)
         c0 = service.cost.copy()
