@@ -62,6 +62,7 @@ SLOW = [  # deselected from the files below (seconds each, under mutmut's trampo
     "tests/test_cbc_master.py::test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed",
 ]
 TESTS = [
+    "tests/test_certificate.py",
     "tests/test_correctors_fake.py",
     "tests/test_rig_file.py",
     "tests/test_properties.py",
