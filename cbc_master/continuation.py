@@ -302,11 +302,11 @@ def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[
         for sgn, r in zip(sides, service.evaluate(reqs)):
             # only a return counts from so far off: a release that leaves may have crossed another orbit.
             # One that came to rest on the orbit says where the orbit is better than the interpolation
-            A = r.release_amplitudes
-            rested = len(A) >= 3 and abs(A[-1] - A[-2]) <= _noise(service, r) and abs(A[-1] - orbit.A1) <= 0.01 * orbit.A1
-            dep = departure(r, A[-1] if rested else orbit.A1, _noise(service, r))
+            A, noise = r.release_amplitudes, _noise(service, r)
+            rested = len(A) >= 3 and abs(A[-1] - A[-2]) <= noise and abs(A[-1] - orbit.A1) <= 0.01 * orbit.A1
+            dep = departure(r, A[-1] if rested else orbit.A1, noise)
             if dep.verdict != "towards":
-                dep = settling(r, _noise(service, r))
+                dep = settling(r, noise)
             if dep.verdict != "towards" or _crosses_branch(history, p_new, orbit.A1, r.A1):
                 dep = replace(dep, verdict="within noise")
             if math.isfinite(dep.d0):
@@ -528,7 +528,8 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             reason = f"{service.cfg.parameter} left [{win_lo:.4g}, {win_hi:.4g}] ({p_pred:.4g})"
             break
         # the bracket's releases cannot move a stiff orbit: hold only, and release it on its side
-        prob = replace(prob, release=0.0 if stiff else service.cfg.continuation.certificate_periods)
+        release = 0.0 if stiff else service.cfg.continuation.certificate_periods
+        prob = replace(prob, release=release)
         sol = corrector.solve(service, prob)
         if sol is None and prob.unknown == "line" and ds > 0.3:
             ds *= 0.5
@@ -541,8 +542,7 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             back = math.copysign(1.0, pts[-1].parameter - pts[-2].parameter) * (1 if after_fold else -1)
             prob = Problem("amplitude", float(np.clip(last.parameter + back * half_width, lo, hi)), last.A1_target,
                            A1_step, last.A0, last.omega, anchor, (A1_min, A1_max), K,
-                           offset=certificate_offset(service, last.A1_target),
-                           release=0.0 if stiff else service.cfg.continuation.certificate_periods)
+                           offset=certificate_offset(service, last.A1_target), release=release)
             progress(f"turning point: solving for the amplitude at {service.cfg.parameter}={prob.parameter:.5g}")
             sol = corrector.solve(service, prob)
         if sol is None:

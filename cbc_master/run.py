@@ -19,7 +19,7 @@ from .journal import Journal
 from .plots import bifurcation_plot
 from .records import PointRecord, write_branch
 from .rig import RigConfig, RigError
-from .service import EvaluationService
+from .service import Cost, EvaluationService
 
 
 class TraceFailed(RuntimeError):
@@ -36,9 +36,8 @@ def run_sweep(service: EvaluationService, journal: Journal, progress: Callable[[
     if done is not None and isinstance(done.get("points"), list):
         progress("open-loop sweep: taken from the journal")
         cost = done.get("cost", {})
-        service.cost.evaluations += int(cost.get("evaluations", 0))
-        service.cost.sim_time += float(cost.get("sim_time", 0.0))
-        service.cost.restarts += int(cost.get("restarts", 0))
+        service.cost.add_work(Cost(int(cost.get("evaluations", 0)), float(cost.get("sim_time", 0.0)),
+                                   restarts=int(cost.get("restarts", 0))))
         return ([PointRecord(**p) for p in done["points"]], [tuple(x) for x in done["lost"]],
                 done.get("failure"))
     ol = service.cfg.openloop

@@ -92,6 +92,18 @@ class Cost:
     def copy(self) -> "Cost":
         return Cost(**asdict(self))
 
+    def count(self, r: EvalResult) -> None:
+        """One evaluation's own cost (its anchor's is counted by the service, once)."""
+        self.evaluations += 1
+        self.sim_time += r.sim_time
+        self.restarts += r.restarts
+
+    def add_work(self, other: "Cost") -> None:
+        """Another account's evaluations, simulated seconds and restarts (wall time is this process's)."""
+        self.evaluations += other.evaluations
+        self.sim_time += other.sim_time
+        self.restarts += other.restarts
+
 
 class LocalRunner:
     """What a chain of state-dependent runs needs (evaluate, rig, cfg, cost) on one FMU instance,
@@ -110,9 +122,7 @@ class LocalRunner:
         for req in requests:
             w0 = time.perf_counter()
             res = self._ev.evaluate(req)
-            self.cost.evaluations += 1
-            self.cost.sim_time += res.sim_time
-            self.cost.restarts += res.restarts
+            self.cost.count(res)
             self.cost.wall_time += time.perf_counter() - w0
             out.append(res)
         return out
@@ -205,9 +215,7 @@ class EvaluationService:
                 runner = LocalRunner(self._local, self.cfg)
                 done.append((fn(runner, *a), runner.cost))
         for _, c in done:
-            self.cost.evaluations += c.evaluations
-            self.cost.sim_time += c.sim_time
-            self.cost.restarts += c.restarts
+            self.cost.add_work(c)
         self.cost.wall_time += time.perf_counter() - w0
         return [r for r, _ in done]
 
@@ -215,14 +223,12 @@ class EvaluationService:
         """Count an evaluation (computed or replayed). Its warm-start anchor run is counted once, the
         first time a request names it, whichever process computed it: so serial, parallel and resumed
         runs report the same totals."""
-        self.cost.evaluations += 1
-        self.cost.sim_time += r.sim_time
+        self.cost.count(r)
         if req.anchor is not None:
             a = req.anchor if self.rig.tunable else replace(req.anchor, parameter=req.parameter)
             if a not in self._anchors_seen:
                 self._anchors_seen.add(a)
                 self.cost.sim_time += steps_for(a.duration, self.cfg.dt) * self.cfg.dt
-        self.cost.restarts += r.restarts
         return r
 
     def _finish(self, req: EvalRequest, res: dict, out: list, i: int) -> None:
