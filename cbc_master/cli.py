@@ -1,4 +1,4 @@
-"""Command line: ``cbc-master trace`` (and ``cbc-master check``)."""
+"""Command line: ``cbc-master trace``, ``reproduce``, ``noise-study`` and ``check``."""
 from __future__ import annotations
 
 import argparse
@@ -63,7 +63,7 @@ def _trace(args) -> int:
     from .correctors import make_corrector
 
     cfg = RigConfig.from_toml(args.rig)
-    corrector = make_corrector(args.corrector) if args.corrector else None
+    corrector = make_corrector(args.corrector, cfg.continuation) if args.corrector else None
     meta = run_trace(cfg, _fmu_path(args, cfg), args.out, resume=args.resume, overwrite=args.overwrite,
                      workers=args.workers,
                      scheduler=args.scheduler, corrector=corrector)
@@ -78,6 +78,15 @@ def _reproduce(args) -> int:
     n = reproduce(args.rig, args.out, quick=args.quick, resume=args.resume, overwrite=args.overwrite,
                   workers=args.workers)
     print(f"study done in {n['wall_time']:.0f} s; report: {args.out}/report.md")
+    return 0
+
+
+def _noise_study(args) -> int:
+    from .noise_study import noise_study
+
+    doc = noise_study(args.rig, args.out, reference=args.reference, levels=args.levels, quick=args.quick,
+                      workers=args.workers, resume=args.resume, overwrite=args.overwrite)
+    print(f"noise study done in {doc['wall_time']:.0f} s; table: {args.out}/noise_study.md")
     return 0
 
 
@@ -104,12 +113,22 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--resume", action="store_true", help="continue an interrupted study")
     r.add_argument("--overwrite", action="store_true", help="discard the study in --out and run it anew")
     r.add_argument("--workers", type=int, default=2)
+    n = sub.add_parser("noise-study", help="trace the branch on an emulated noisy rig at the levels of the rig's "
+                                           "[noise_study] and compare with the clean branch")
+    n.add_argument("--rig", default=default_rig(), help="rig file with a [noise_study] section (default: the tyre's)")
+    n.add_argument("--out", default="results", help="output folder (default: results; traces in OUT/noise/)")
+    n.add_argument("--reference", help="clean branch.json to compare with (default: OUT/run/branch.json of reproduce)")
+    n.add_argument("--levels", type=float, nargs="+", help="noise levels (default: the rig file's)")
+    n.add_argument("--quick", action="store_true", help="the rig file's quick_levels")
+    n.add_argument("--resume", action="store_true", help="continue an interrupted study")
+    n.add_argument("--overwrite", action="store_true", help="discard earlier noisy traces in OUT/noise/")
+    n.add_argument("--workers", type=int, default=2)
     c = sub.add_parser("check", help="check a rig file against an FMU and exit")
     c.add_argument("--fmu")
     c.add_argument("--rig", required=True)
     args = ap.parse_args(argv)
     try:
-        return {"trace": _trace, "check": _check, "reproduce": _reproduce}[args.cmd](args)
+        return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study}[args.cmd](args)
     except RigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -247,7 +247,7 @@ def _response(service: EvaluationService, prob: Problem, sol, orbit: EvalResult,
     return verdict, f"; held-orbit response dA1/dtarget = {r:.3g} +- {err:.2g} (< 1 attracts, > 1 repels)"
 
 
-def _decide(below: list, above: list, delta: float):
+def _decide(below: list, above: list, delta: float, sides_needed: int = 1):
     """Per side the release that decides; of those, one held within 3 x the certificate offset
     `delta` (the linear regime) if any, the one furthest from the orbit among them; then the verdict
     of the two sides, the exponent and its error."""
@@ -257,7 +257,7 @@ def _decide(below: list, above: list, delta: float):
 
     pick = lambda side: max(side, key=key, default=NO_DEPARTURE)  # noqa: E731
     b, a = pick(below), pick(above)
-    return (*stability_from_departures(b, a), b, a)
+    return (*stability_from_departures(b, a, sides_needed), b, a)
 
 
 def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[PointRecord], corrector: str,
@@ -273,6 +273,8 @@ def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[
     (xa, ra), (xb, rb), w = sol.bracket
     p_new, A1t = prob.at(sol.value)
     orbit = interpolate_result(ra, rb, w)
+    if math.isfinite(sol.A1):  # fitted over more nodes than the two (RegressionCorrector)
+        orbit = replace(orbit, A1=sol.A1)
     slope, slope_err = (0.0, 0.0) if prob.unknown == "amplitude" else _branch_slope(history, p_new, orbit.A1)
     below, above = [], []
     delta = certificate_offset(service, orbit.A1)
@@ -287,7 +289,7 @@ def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[
             dep = replace(dep, verdict="within noise")
         if math.isfinite(dep.d0):
             (below if dep.d0 < 0 else above).append(dep)
-    stability, lam, lam_err, b, a = _decide(below, above, delta)
+    stability, lam, lam_err, b, a = _decide(below, above, delta, service.cfg.continuation.certificate_sides)
     extra = ""
     decided_by = None
     if stability == "undetermined":
@@ -313,7 +315,7 @@ def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[
                 (below if dep.d0 < 0 else above).append(dep)
             if dep.verdict == "towards" and decided_by is None:
                 decided_by = sgn
-        stability, lam, lam_err, b, a = _decide(below, above, delta)
+        stability, lam, lam_err, b, a = _decide(below, above, delta, service.cfg.continuation.certificate_sides)
         extra = f"; stiff orbit, released again from target offset{'s -/+' if len(sides) == 2 else ''} " \
                 f"{' '.join(f'{sgn * big:+.3g}' for sgn in sides)}"
         if stability == "undetermined":
@@ -327,6 +329,8 @@ def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[
     pt.growth_below, pt.growth_above = b.rate, a.rate
     pt.certificate_delta = max(abs(b.d0) if math.isfinite(b.d0) else 0.0, abs(a.d0) if math.isfinite(a.d0) else 0.0)
     pt.exponent, pt.exponent_err = lam, lam_err
+    dp_dx = {"parameter": 1.0, "amplitude": 0.0, "line": prob.direction[0]}[prob.unknown]
+    pt.parameter_err, pt.A1_err = abs(dp_dx) * sol.value_err, sol.A1_err
     return pt, decided_by
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field, replace
+from typing import Callable
 
 import numpy as np
 
@@ -73,6 +74,9 @@ class Solution:
     note: str = ""
     bracket: tuple | None = None  # ((x_a, result_a), (x_b, result_b), w): the root interpolated at weight w
     released: list = field(default_factory=list)  # (x, result) of every evaluation released after its hold
+    value_err: float = math.nan   # standard error of the unknown's value from the measurement noise
+    A1: float = math.nan          # the orbit's A1 at the root, where fitted (RegressionCorrector; else nan)
+    A1_err: float = math.nan      # its standard error
 
 
 def poly_root(xs: np.ndarray, ys: np.ndarray, centre: float, lo: float, hi: float, degree: int = 3) -> float | None:
@@ -312,6 +316,54 @@ def _parabola_root(ok: list, a: tuple, b: tuple, linear: float) -> float:
     return min(inside, key=lambda r: abs(r - linear)) if inside else linear
 
 
+@dataclass(frozen=True)
+class RootFit:
+    """A weighted straight line through noisy values of Phi and A1 against the unknown x, its root
+    and the standard errors that the nodes' own scatter (EvalResult.A1_sem / R_sem) implies."""
+
+    x: float        # root of Phi
+    x_err: float
+    A1: float       # measured A1 of the held orbit at the root
+    A1_err: float
+    nodes: int
+
+
+def _wls(x: np.ndarray, y: np.ndarray, sd: np.ndarray):
+    """Weighted least-squares line y = c0 + c1 (x - xm): (xm, c, covariance), the covariance widened by
+    the reduced chi-square when the line's residuals scatter more than the stated errors do."""
+    w = 1.0 / sd**2
+    xm = float(np.sum(w * x) / np.sum(w))
+    X = np.column_stack([np.ones_like(x), x - xm])
+    cov = np.linalg.inv(X.T @ (w[:, None] * X))
+    c = cov @ (X.T @ (w * y))
+    if len(x) > 2:
+        chi2 = float(np.sum(w * (y - X @ c) ** 2)) / (len(x) - 2)
+        cov = cov * max(chi2, 1.0)
+    return xm, c, cov
+
+
+def fit_root(nodes: list, phi: Callable, sem: Callable, floor: float = 1e-12) -> RootFit | None:
+    """The root of Phi on a weighted line through the nodes (x, result) and the orbit's A1 there.
+    Why a fit and not the two nearest values: on a noisy rig each Phi carries the held orbit's noise,
+    and a line through all nodes near the root averages it, with an error that says how well."""
+    ok = [(x, r) for x, r in nodes if r.settled and math.isfinite(phi(x, r)) and math.isfinite(r.A1)]
+    if len(ok) < 2 or len({x for x, _ in ok}) < 2:
+        return None
+    x = np.array([e[0] for e in ok], dtype=float)
+    sd = np.array([max(sem(r), floor) if math.isfinite(sem(r)) else floor for _, r in ok])
+    xm, c, cov = _wls(x, np.array([phi(xi, r) for xi, r in ok]), sd)
+    if c[1] == 0.0:
+        return None
+    u = -c[0] / c[1]  # root, relative to xm
+    x_err = math.sqrt(max(cov[0, 0] + u * u * cov[1, 1] + 2 * u * cov[0, 1], 0.0)) / abs(c[1])
+    sdA = np.array([max(r.A1_sem, floor) if math.isfinite(r.A1_sem) else floor for _, r in ok])
+    xa, a, covA = _wls(x, np.array([r.A1 for _, r in ok]), sdA)
+    v = xm + u - xa
+    A1 = float(a[0] + a[1] * v)
+    A1_err = math.sqrt(max(covA[0, 0] + v * v * covA[1, 1] + 2 * v * covA[0, 1], 0.0) + (a[1] * x_err) ** 2)
+    return RootFit(float(xm + u), x_err, A1, A1_err, len(ok))
+
+
 class BracketCorrector(Corrector):
     """Two held orbits either side of the prediction in one parallel batch, each released after its
     hold; the root of Phi is interpolated between them (secant steps until Phi changes sign), and the
@@ -324,6 +376,13 @@ class BracketCorrector(Corrector):
 
     def __init__(self, harmonics: int = 6, release_until: float = 0.5, max_evals: int = 6):
         self.harmonics, self.release_until, self.max_evals = harmonics, release_until, max_evals
+
+    def sem(self, result) -> float:
+        """Standard error of the measure Phi is built on (the noise of one evaluation's Phi)."""
+        return result.R_sem if self.harmonics else result.A1_sem
+
+    def _phi_of(self, problem: Problem) -> Callable:
+        return lambda x, r: self.phi(problem.at(x)[1], r)
 
     def _evaluate(self, service: EvaluationService, problem: Problem, xs: list[float]) -> list:
         """Hold, then release for problem.release periods (ended early once the motion is gone)."""
@@ -352,10 +411,12 @@ class BracketCorrector(Corrector):
                     guess = _parabola_root(ok, a, b, root)
                     done += self._evaluate(service, problem, [max(guess - h, a[0]), min(guess + h, b[0])])
                     continue
+                err = fit_root([(a[0], a[1]), (b[0], b[1])], self._phi_of(problem), self.sem)
                 return Solution(root, self.name, [(e[0], e[2]) for e in ok], len(done) - len(ok),
                                 f"bracket, {len(done)} evaluations, root interpolated at w={w:.3f}",
                                 bracket=((a[0], a[1]), (b[0], b[1]), w),
-                                released=[(e[0], e[1]) for e in done])
+                                released=[(e[0], e[1]) for e in done],
+                                value_err=err.x_err if err else math.nan, A1_err=err.A1_err if err else math.nan)
             if len(done) >= (3 if problem.unknown == "line" else self.max_evals) or len(ok) < 2:
                 break  # on a line one secant step only: a miss there is cheaper to retry shorter
             (x0, _, f0), (x1, _, f1) = sorted(ok, key=lambda e: abs(e[2]))[:2]
@@ -374,8 +435,68 @@ class BracketCorrector(Corrector):
         return sol
 
 
+class RegressionCorrector(BracketCorrector):
+    """For noisy rigs: the bracket, then more held (and released) orbits around its root, one batch
+    of two per round, until a weighted line through every node near the root places the orbit's A1
+    to within `[continuation] uncertainty_target` x A1 (standard error) or `max_nodes` are spent.
+
+    Why: on a rig with noise an interpolation between two noisy Phi values puts the root wherever
+    the noise does; the seed fits a polynomial surrogate for this reason (Sect. 5), and local
+    regression is what CBC on real rigs does. The line's standard errors, widened by its residual
+    scatter, are the point's stated uncertainty (PointRecord.parameter_err, A1_err).
+
+    Two target harmonics, not six: on a rig whose rate is derived from a noisy, quantised angle the
+    higher harmonics of the measured orbit are mostly noise, and a target that follows them pushes
+    the held orbit around until the hold is lost (measured on the tyre at the moderate noise level
+    of docs/noisy-rig.md: 2 of 3 holds lost with six harmonics, none with two)."""
+
+    name = "regression"
+
+    def __init__(self, harmonics: int = 2, release_until: float = 0.5, max_evals: int = 6, max_nodes: int = 6,
+                 uncertainty_target: float = 0.005):
+        super().__init__(harmonics, release_until, max_evals)
+        if not (math.isfinite(uncertainty_target) and uncertainty_target > 0):
+            raise ValueError(f"uncertainty_target={uncertainty_target!r} out of range: must be finite and > 0")
+        self.max_nodes, self.uncertainty_target = max_nodes, uncertainty_target
+
+    def solve(self, service: EvaluationService, problem: Problem) -> Solution | None:
+        sol = super().solve(service, problem)
+        if sol is None or sol.bracket is None:
+            return sol
+        target = self.uncertainty_target
+        (xa, _), (xb, _), _ = sol.bracket
+        h = 0.5 * abs(xb - xa)
+        nodes = list(sol.released)
+        phi = self._phi_of(problem)
+        lo_b, hi_b = problem.bounds
+        fit = None
+        while True:
+            near = [(x, r) for x, r in nodes if abs(x - sol.value) <= 3 * h]
+            fit = fit_root(near, phi, self.sem)
+            if fit is None or not lo_b <= fit.x <= hi_b or abs(fit.x - sol.value) > 3 * h:
+                fit = None
+                break
+            if fit.A1_err <= target * abs(fit.A1) or len(nodes) + 2 > self.max_nodes:
+                break
+            xs = [min(max(fit.x + d, lo_b), hi_b) for d in (-0.5 * h, 0.5 * h)]
+            nodes += [(x, r) for x, r, _ in self._evaluate(service, problem, xs)]
+        if fit is None:  # the line does not hold (Phi bends, or noise swamps it): keep the bracket
+            sol.released = nodes
+            return sol
+        # the orbit's other measures come from the two nodes nearest the root on either side
+        below = [(x, r) for x, r in nodes if x <= fit.x and r.settled]
+        above = [(x, r) for x, r in nodes if x > fit.x and r.settled]
+        a = max(below, key=lambda e: e[0]) if below else sol.bracket[0]
+        b = min(above, key=lambda e: e[0]) if above else sol.bracket[1]
+        w = (fit.x - a[0]) / (b[0] - a[0]) if b[0] != a[0] else 0.5
+        return replace(sol, value=fit.x, bracket=(a, b, w), released=nodes, value_err=fit.x_err, A1=fit.A1,
+                       A1_err=fit.A1_err,
+                       note=f"regression over {fit.nodes} nodes ({len(nodes)} evaluations), A1 +- {fit.A1_err:.3g}")
+
+
 CORRECTORS = {
     "bracket": BracketCorrector,
+    "regression": RegressionCorrector,
     "seed": SeedSurrogateCorrector,
     "harmonic": HarmonicTargetCorrector,
     "release": ReleaseTestCorrector,
@@ -385,9 +506,11 @@ CORRECTORS = {
 }
 
 
-def make_corrector(name: str) -> Corrector:
-    """A corrector by its short name (see CORRECTORS)."""
-    try:
-        return CORRECTORS[name]()
-    except KeyError:
-        raise ValueError(f"corrector {name!r} not one of {sorted(CORRECTORS)}") from None
+def make_corrector(name: str, settings=None) -> Corrector:
+    """A corrector by its short name (see CORRECTORS), with its options from the rig file's
+    [continuation] section `settings` where it has any (regression: uncertainty_target)."""
+    if name not in CORRECTORS:
+        raise ValueError(f"corrector {name!r} not one of {sorted(CORRECTORS)}")
+    if name == "regression" and settings is not None:
+        return RegressionCorrector(uncertainty_target=settings.uncertainty_target)
+    return CORRECTORS[name]()

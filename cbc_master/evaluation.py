@@ -19,7 +19,7 @@ import numpy as np
 
 from .control import PhaseLockedPD
 from .fmu import FMUStepError
-from .measure import PeriodTracker, steady_state
+from .measure import PeriodTracker, extended, mean_sem, steady_state
 from .rig import Rig
 
 
@@ -90,6 +90,8 @@ class EvalResult:
     shape: list[float] = field(default_factory=list)
     restarts: int = 0             # new FMU instances this evaluation needed for a fixed parameter
     top: float = math.nan         # mean largest angle per period (the orbit's turning point)
+    A1_sem: float = math.nan      # standard error of A1 (and of R_mean) from the window's period-to-period
+    R_sem: float = math.nan       # scatter (measure.mean_sem); what the noise leaves uncertain
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -211,6 +213,7 @@ class Evaluator:
             a = replace(a, parameter=req.parameter)
         cached = self._anchors.get(a)
         if cached is None:
+            rig.reseed("anchor", json.dumps(asdict(a), sort_keys=True))
             if rig.tunable:
                 rig.cold_start(a.parameter, self._on_orbit_values(a.A1, a.A0, a.omega))
             else:
@@ -227,6 +230,7 @@ class Evaluator:
         else:
             self._anchors.move_to_end(a)
         rig.restore(cached[0])
+        rig.reseed("request", req.key())
         if rig.tunable:
             rig.set_parameter(req.parameter)
         return list(cached[1]) if a.harmonics == req.harmonics else []
@@ -237,6 +241,7 @@ class Evaluator:
         w0 = time.perf_counter()
         sim0 = rig.sim_time - self.anchor_sim_time  # anchors are counted by the service, once each
         r0 = self.restarts
+        rig.reseed("request", req.key())
         try:
             shape = self._start(req)
             if len(shape) != 2 * req.harmonics:  # cold starts and anchors of another target start circular
@@ -294,10 +299,12 @@ def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0
     After each whole period an enabled controller's target follows the measurement (fixed points):
     A0, omega and, for a shape-matched target, the harmonics of the orbit's polar radius.
     """
-    tracker = PeriodTracker(harmonics)
+    tracker = PeriodTracker(harmonics, rig.cfg.measure.rate_hysteresis)
     dt = rig.cfg.dt
     n = steps_for(duration, dt)
     verdict = None
+    sem = gate.sem_relative if gate is not None else 0.0
+    settled_from: int | None = None  # measuring on after settling (sem): the window's first period
     fmu = rig.fmu
     has_torque = bool(rig.vr_torque)
     has_rec = bool(rig.record_names)
@@ -314,10 +321,18 @@ def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0
                 ctl.omega = st.omega
                 if harmonics:
                     ctl.shape = list(st.R_shape)
-            if gate is not None:
+            if settled_from is not None:
+                verdict = extended(tracker.periods, settled_from)
+                # the scatter of a few periods says little about the noise: judge it on 3 windows at least
+                if (len(verdict.window) >= 3 * gate.window
+                        and mean_sem([p.A1 for p in verdict.window]) <= sem * abs(verdict.A1)):
+                    break
+            elif gate is not None:
                 verdict = steady_state(tracker.periods, gate)
                 if verdict is not None and verdict.settled:
-                    break
+                    if not sem:
+                        break
+                    settled_from = len(tracker.periods) - len(verdict.window)
             if leave is not None and len(tracker.periods) >= 2 and abs(st.A1 - leave[0]) > leave[1] * leave[0]:
                 break
         rig.step(u, dt)
@@ -339,6 +354,7 @@ def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:
     def mean(attr):
         return float(np.mean([getattr(p, attr) for p in window]))
 
+    sems = dict(A1_sem=mean_sem([p.A1 for p in window]), R_sem=mean_sem([p.R_mean for p in window]))
     recs = {}
     for j, name in enumerate(rig.record_names):
         vals = [p.records[j] for p in window]
@@ -346,4 +362,4 @@ def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:
     return EvalResult(settled, A1, A0, om, mean("peak"), spread, mean("u_rms"),
                       float(max(p.u_peak for p in window)), mean("u_psi"), mean("u_rate"), mean("plant_rms"),
                       recs, 0.0, 0.0, len(tracker.periods), None if settled else "not settled within max_time",
-                      R_mean=mean("R_mean"), top=mean("top"))
+                      R_mean=mean("R_mean"), top=mean("top"), **sems)

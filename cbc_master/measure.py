@@ -95,23 +95,33 @@ def analyse_period(S: np.ndarray, t0: float, t1: float, K: int = 0) -> PeriodSta
 
 
 class PeriodTracker:
-    """Collects samples and closes a period at each upward zero crossing of the rate."""
+    """Collects samples and closes a period at each upward zero crossing of the rate.
 
-    def __init__(self, harmonics: int = 0) -> None:
+    With ``hysteresis`` h > 0 a crossing counts only if the rate has been below -h since the last
+    one, and at least half the last period after it: a noisy rate crosses zero many times near each
+    true crossing, and noise just after one can dip below -h."""
+
+    def __init__(self, harmonics: int = 0, hysteresis: float = 0.0) -> None:
         self.harmonics = harmonics
+        self.hysteresis = hysteresis
         self.rows: list[list[float]] = []
         self.crossings: list[float] = []
         self.periods: list[PeriodStats] = []
         self._start = 0
+        self._armed = False
 
     def add(self, row: list[float]) -> PeriodStats | None:
         rows = self.rows
         rows.append(row)
+        if row[V] < -self.hysteresis and (not self.hysteresis or len(self.crossings) < 2
+                                          or row[T] - self.crossings[-1] > 0.5 * (self.crossings[-1] - self.crossings[-2])):
+            self._armed = True
         if len(rows) < 2:
             return None
         va, vb = rows[-2][V], row[V]
-        if not (va < 0.0 <= vb):
+        if not (va < 0.0 <= vb and self._armed):
             return None
+        self._armed = False
         ta, tb = rows[-2][T], row[T]
         tc = ta - va * (tb - ta) / (vb - va)
         self.crossings.append(tc)
@@ -127,6 +137,22 @@ class PeriodTracker:
     def series(self, t_from: float) -> np.ndarray:
         S = np.array(self.rows)
         return S[S[:, T] >= t_from]
+
+
+def mean_sem(values) -> float:
+    """Standard error of the mean of a series of per-period values, widened for their lag-1
+    autocorrelation rho (clipped to [0, 0.9]) by sqrt((1 + rho) / (1 - rho)): a held orbit's noise
+    is correlated from period to period. NaN for fewer than 3 values."""
+    y = np.asarray(values, dtype=float)
+    n = y.size
+    if n < 3 or not np.all(np.isfinite(y)):
+        return math.nan
+    d = y - y.mean()
+    var = float(d @ d) / (n - 1)
+    if var == 0.0:
+        return 0.0
+    rho = min(max(float(d[1:] @ d[:-1]) / float(d @ d), 0.0), 0.9)
+    return math.sqrt(var / n * (1 + rho) / (1 - rho))
 
 
 @dataclass
@@ -155,6 +181,21 @@ def steady_state(periods: list[PeriodStats], cfg: MeasureSettings) -> GateVerdic
     om = mean(last, "omega")
     dom = abs(om - mean(prev, "omega")) / om
     tol = cfg.tol_amplitude + cfg.tol_relative * mean(last, "A1")
-    settled = dA1 < tol and dA0 < tol and dom < cfg.tol_omega
+    if cfg.tol_sigma:
+        def se(attr):  # standard error of the difference of the two window means
+            return math.sqrt(np.var([getattr(p, attr) for p in last], ddof=1) / W
+                             + np.var([getattr(p, attr) for p in prev], ddof=1) / W)
+        settled = (dA1 < tol + cfg.tol_sigma * se("A1") and dA0 < tol + cfg.tol_sigma * se("A0")
+                   and dom < cfg.tol_omega + cfg.tol_sigma * se("omega") / om)
+    else:
+        settled = dA1 < tol and dA0 < tol and dom < cfg.tol_omega
     spread = float(np.std([p.A1 for p in last]))
     return GateVerdict(settled, mean(last, "A1"), mean(last, "A0"), om, spread, last)
+
+
+def extended(periods: list[PeriodStats], first: int) -> GateVerdict:
+    """The settled verdict over every period from index `first` on (measured on after settling)."""
+    window = periods[first:]
+    A = [p.A1 for p in window]
+    return GateVerdict(True, float(np.mean(A)), float(np.mean([p.A0 for p in window])),
+                       float(np.mean([p.omega for p in window])), float(np.std(A)), window)

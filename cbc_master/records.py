@@ -52,6 +52,8 @@ class PointRecord:
     seq: int = 0                  # position along the traced branch (start 0, towards the Hopf point < 0)
     exponent: float = math.nan    # measured Floquet exponent of the orbit (the releases' departure rate) [1/s]
     exponent_err: float = math.nan  # its standard error [1/s] (nan: only a bound or nothing measured)
+    parameter_err: float = math.nan  # standard error of the parameter from the measurement noise (CBC points)
+    A1_err: float = math.nan        # ... and of A1 (corrector's fit, or its bracket's interpolation)
 
     def flat(self) -> dict:
         d = asdict(self)
@@ -202,15 +204,16 @@ def settling(res: EvalResult | None, noise: float) -> Departure:
     return Departure(d0, math.nan, math.nan, "within noise", len(a) + 1)
 
 
-def stability_from_departures(below: Departure, above: Departure) -> tuple[str, float, float]:
+def stability_from_departures(below: Departure, above: Departure, sides_needed: int = 1) -> tuple[str, float, float]:
     """(stability, exponent, its error) from the releases below and above the orbit.
 
     Both sides away: unstable; both towards: stable; one side within the noise: the other decides
-    (a hyperbolic orbit departs or returns on both sides alike); away on one side and towards on the
-    other is the signature of a fold (semi-stable), undetermined."""
+    (a hyperbolic orbit departs or returns on both sides alike) unless ``sides_needed`` is 2 (a noisy
+    rig, where one side's verdict may be the noise's); away on one side and towards on the other is
+    the signature of a fold (semi-stable), undetermined."""
     sides = [s for s in (below, above) if s.verdict != "within noise"]
     verdicts = {s.verdict for s in sides}
-    if len(verdicts) != 1:
+    if len(verdicts) != 1 or len(sides) < sides_needed:
         return "undetermined", math.nan, math.nan
     measured = [s for s in sides if math.isfinite(s.rate_err)]
     if measured:

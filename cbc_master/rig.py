@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 
 from .fmu import PlantFMU
+from .rig_emulator import RigEmulator
 from .rig_file import MeasureSettings, RigError, RigFile, expand_placeholders, load_rig_file, parse_rig
 
 __all__ = ["MeasureSettings", "Rig", "RigConfig", "RigError", "check_rig", "settable_before_initialisation"]
@@ -155,6 +156,10 @@ def check_rig(cfg: RigConfig, fmu: PlantFMU) -> list[str]:
                             "(set between steps) or fixed (re-instantiated at each value)")
         if var.type != "Real":
             problems.append(f"parameter '{cfg.parameter}': type {var.type}, expected Real")
+        emu = cfg.file.emulator
+        if emu is not None and emu.parameter_ripple > 0 and var.variability != "tunable":
+            problems.append(f"[emulator] parameter_ripple={emu.parameter_ripple}: the parameter '{cfg.parameter}' is "
+                            f"{var.variability}, a ripple needs a tunable one (set parameter_ripple = 0)")
         for end in cfg.parameter_range:
             in_range(cfg.parameter, "[parameter] range", end)
     for name, value in cfg.start.items():
@@ -202,20 +207,32 @@ class Rig:
         self._rec_other = [i for i, t in enumerate(types) if t != "Real"]
         self.vr_torque = [f.vr(n) for n in self.torque_names]
         self.active = False
+        self.applied = 0.0    # the input the plant received in the last step (after the emulated actuator)
         self.sim_time = 0.0  # simulated seconds of every step this rig made (cost accounting)
         #: a tunable parameter is set between steps; a fixed one needs a new instance per value
         self.tunable = f.variables[cfg.parameter].variability == "tunable"
         self.value: float | None = None  # the parameter value of the running instance
         #: (A1, A0, omega, top) of the last orbit measured on the running instance (restarts start there)
         self.orbit: tuple[float, float, float, float] = (0.0, 0.0, 1.0, math.nan)
+        #: the emulated test rig between master and plant (None: the FMU's own signals)
+        self.emulator = RigEmulator(cfg.file.emulator, cfg.dt) if cfg.file.emulator is not None else None
+        self.vr_parameter = f.vr(cfg.parameter)
+        self._ripple = self.emulator is not None and self.tunable and cfg.file.emulator.parameter_ripple > 0
 
     # ---- snapshots: the FMU state with what the master knows about it ---------------------------
     def snapshot(self):
-        return (self.fmu.get_state(), self.value, self.orbit)
+        return (self.fmu.get_state(), self.value, self.orbit, self.emulator.state() if self.emulator else None)
 
     def restore(self, snap) -> None:
         self.fmu.set_state(snap[0])
         self.value, self.orbit = snap[1], snap[2]
+        if self.emulator is not None:
+            self.emulator.set_state(snap[3])
+
+    def reseed(self, *keys: str) -> None:
+        """Fix the emulated rig's noise from here on by these keys (no-op without an emulator)."""
+        if self.emulator is not None:
+            self.emulator.reseed(*keys)
 
     def free(self, snap) -> None:
         self.fmu.free_state(snap[0])
@@ -234,6 +251,8 @@ class Rig:
         self.fmu.instantiate(values)
         self.active = True
         self.value = parameter
+        if self.emulator is not None:
+            self.emulator.reset()
 
     def _check_range(self, value: float) -> None:
         lo, hi = self.cfg.parameter_range
@@ -250,11 +269,26 @@ class Rig:
         self.value = value
 
     def measure(self) -> tuple[float, float]:
+        """(angle, rate) as the master sees them: through the emulated rig's sensors, if any (call once
+        per communication step: the sensors' filters advance with each call)."""
+        psi, om = self.fmu.get_reals(self.vr_meas)
+        if self.emulator is not None:
+            return self.emulator.sense(psi, om)
+        return psi, om
+
+    def true_measure(self) -> tuple[float, float]:
+        """The plant's own angle and rate (what no lab sensor gives; for tests and studies)."""
         psi, om = self.fmu.get_reals(self.vr_meas)
         return psi, om
 
     def step(self, torque: float, dt: float | None = None) -> None:
+        """One communication step with the commanded input (through the emulated actuator, if any)."""
         dt = self.cfg.dt if dt is None else dt
+        if self.emulator is not None:
+            torque = self.emulator.actuate(torque)
+            if self._ripple:
+                self.fmu.set_reals([self.vr_parameter], [self.value * self.emulator.parameter_factor()])
+        self.applied = torque
         self.fmu.set_reals(self.vr_in, [torque])
         self.fmu.do_step(dt)
         self.sim_time += dt

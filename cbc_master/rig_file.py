@@ -27,6 +27,8 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, fiel
 CORRECTOR_HELP: dict[str, str] = {
     "bracket": "shape-matched target, two held and released orbits either side of the prediction (one parallel "
                "batch), root interpolated, the releases certify stability (default; ~2 evaluations per point)",
+    "regression": "for noisy rigs: the bracket, then more held orbits around its root until a weighted line "
+                  "through them places A1 to uncertainty_target (a regression surrogate, as the seed's Sect. 5)",
     "secant": "shape-matched target, secant steps on the zero problem, mesh fallback near folds (unbiased)",
     "harmonic": "shape-matched target, the seed's 7-node mesh and cubic fit (unbiased, ~2x the cost of secant)",
     "release": "hold, release and fit the open-loop growth rate on a mesh (unbiased, slow)",
@@ -34,7 +36,7 @@ CORRECTOR_HELP: dict[str, str] = {
     "release-bisection": "release test by classification (grows/decays), bisection in the parameter",
     "seed": "the seed's corrector: one-harmonic target, 7-node mesh (biased where orbits are not sinusoidal)",
 }
-CorrectorName = Literal["bracket", "secant", "harmonic", "release", "release-harmonic", "release-bisection", "seed"]
+CorrectorName = Literal["bracket", "regression", "secant", "harmonic", "release", "release-harmonic", "release-bisection", "seed"]
 DEFAULT_CORRECTOR = "bracket"
 
 
@@ -218,6 +220,57 @@ class MeasureSettings(Section):
     tol_omega: Positive = _unit("1", "... and omega changes less than this (relative)", default=1e-3)
     max_time: Positive = _unit("s", "simulated time before an evaluation is declared unsettled", default=40.0)
     skip: Annotated[int, Ge(0), Le(1000)] = _unit("periods", "first periods ignored (transient)", default=2)
+    tol_sigma: Annotated[float, Strict(), Field(allow_inf_nan=False), Ge(0), Le(10)] = _unit(
+        "1", "noisy rigs: the gate also tolerates this many standard errors of the difference of the two window "
+             "means, so that it waits for drift to end, not for noise to vanish (0: off)", default=0.0)
+    sem_relative: Annotated[float, Strict(), Field(allow_inf_nan=False), Ge(0), Le(1)] = _unit(
+        "1", "noisy rigs: once settled, measure on until the standard error of the mean A1 is below this "
+             "fraction of A1 (or max_time); 0: the gate's window only", default=0.0)
+    rate_hysteresis: NonNegative = _unit("rate", "noisy rigs: a period starts at an upward zero crossing of the "
+                                         "measured rate only after the rate has been below minus this since the "
+                                         "last one (noise crosses zero many times)", default=0.0)
+
+
+class Emulator(Section):
+    """An emulated test rig between the master and the plant FMU (rig_emulator.py): process noise,
+    sensor noise and quantisation, actuator limits and latency; off unless the section is given."""
+
+    seed: Annotated[int, Strict(), Ge(0), Lt(2**63)] = _unit("", "random seed; with the request, it fixes every "
+                                                            "noise sample (journal, resume, workers stay exact)",
+                                                            default=0)
+    disturbance_rms: NonNegative = _unit("input", "RMS of a random torque added to the plant's input",
+                                         default=0.0)
+    disturbance_bandwidth: Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(1e4)] = _unit(
+        "Hz", "corner frequency of the disturbance (first-order band limit of white noise)", default=10.0)
+    parameter_ripple: Annotated[float, Strict(), Field(allow_inf_nan=False), Ge(0), Le(0.5)] = _unit(
+        "1", "RMS of a random ripple of the parameter, fraction of its value (a tunable parameter only: the belt "
+             "speed)", default=0.0)
+    parameter_ripple_bandwidth: Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(1e4)] = _unit(
+        "Hz", "corner frequency of the parameter ripple", default=1.0)
+    angle_noise: NonNegative = _unit("angle", "RMS of white sensor noise on the angle", default=0.0)
+    counts_per_revolution: Annotated[int, Strict(), Ge(0), Le(2**40)] = _unit(
+        "", "encoder resolution: the angle is quantised to angle_per_revolution / counts (0: not quantised)",
+        default=0)
+    angle_per_revolution: Positive = _unit("angle", "one revolution in the angle's unit (2 pi for rad)",
+                                           default=6.283185307179586)
+    rate: Literal["true", "measured", "derived"] = _unit(
+        "", "`true`: the plant's rate; `measured`: plus white noise rate_noise; `derived`: a rig's estimate, "
+            "the difference of the measured angle over a step, low-pass filtered at rate_filter", default="true")
+    rate_noise: NonNegative = _unit("rate", "RMS of white sensor noise on the rate (rate = measured)", default=0.0)
+    rate_filter: Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(1e5)] = _unit(
+        "Hz", "corner frequency of the first-order filter of the derived rate", default=30.0)
+    sample_steps: Annotated[int, Strict(), Ge(1), Le(1000)] = _unit(
+        "steps", "the sensors are sampled every this many communication steps and held between", default=1)
+    torque_limit: Positive | None = _unit("input", "actuator saturation |input| <= this (none: no limit)",
+                                          default=None)
+    lag: NonNegative = _unit("s", "time constant of the actuator's first-order lag", default=0.0)
+    latency: Annotated[int, Strict(), Ge(0), Le(1000)] = _unit(
+        "steps", "the commanded input reaches the actuator this many communication steps later", default=0)
+
+    @property
+    def quantum(self) -> float:
+        """Angle quantisation step (0: none)."""
+        return self.angle_per_revolution / self.counts_per_revolution if self.counts_per_revolution else 0.0
 
 
 class OpenLoop(Section):
@@ -283,6 +336,11 @@ class Continuation(Section):
     certificate_stiff: Positive = _unit("1", "target offset, fraction of A1, of the second release of an orbit "
                                         "whose held orbits stayed within the noise of the branch", default=0.15)
     certificate_min_rate: NonNegative = _unit("1/s", "net release growth rates below this are noise", default=0.0)
+    certificate_sides: Literal[1, 2] = _unit("", "releases that must agree for a verdict: 1 (the other side may be "
+                                             "within the noise) or 2 (noisy rigs: both sides)", default=1)
+    uncertainty_target: Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(1)] = _unit(
+        "1", "corrector regression: add held orbits until a point's A1 has this standard error, fraction of A1",
+        default=0.005)
     plot: Plot = _unit("", "amplitude axis of bifurcation.png", default_factory=Plot)
 
     @model_validator(mode="after")
@@ -356,6 +414,25 @@ class Study(Section):
         return self
 
 
+class NoiseStudy(Section):
+    """``cbc-master noise-study``: the branch traced on the emulated rig at several noise levels."""
+
+    levels: list[Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(100)]] = _unit(
+        "", "noise levels, multiples of `emulator` (its noise RMS values and the measure's rate_hysteresis "
+            "scale; resolution, latency and filters do not)", default_factory=lambda: [1.0])
+    emulator: Emulator = _unit("", "the emulated rig at level 1 (its disturbance_rms is replaced when "
+                                   "disturbance_relative is given)", default_factory=Emulator)
+    disturbance_relative: NonNegative | None = _unit(
+        "1", "disturbance RMS at level 1 as a fraction of the plant torque's RMS on the clean unstable orbit at "
+             "[continuation] start", default=None)
+    measure: dict[str, Any] = _unit("", "[measure] keys replaced on the noisy rig", default_factory=dict)
+    continuation: dict[str, Any] = _unit("", "[continuation] keys replaced on the noisy rig", default_factory=dict)
+    separatrix: bool = _unit("", "also run the [study] separatrix experiment open loop on each noisy rig",
+                             default=True)
+    quick_levels: list[Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(100)]] = _unit(
+        "", "levels of `noise-study --quick`", default_factory=lambda: [1.0])
+
+
 class RigFile(Section):
     """The whole rig file."""
 
@@ -369,9 +446,12 @@ class RigFile(Section):
     kick: Kick = Field(default_factory=Kick)
     on_orbit_start: OnOrbitStart = Field(default_factory=OnOrbitStart)
     measure: MeasureSettings = Field(default_factory=MeasureSettings)
+    emulator: Emulator | None = _unit("", "an emulated noisy rig between the master and the FMU (none: the FMU "
+                                          "as it is)", default=None)
     openloop: OpenLoop
     continuation: Continuation
     study: Study | None = None
+    noise_study: NoiseStudy | None = _unit("", "settings of `cbc-master noise-study`", default=None)
 
     @model_validator(mode="after")
     def _cross(self) -> "RigFile":
@@ -393,6 +473,13 @@ class RigFile(Section):
             for label, v, _ in self.study.orbits:
                 if not lo <= v <= hi:
                     problems.append(f"study.orbits {label}: {v} outside [parameter] range [{lo}, {hi}]")
+        ns = self.noise_study
+        if ns is not None:
+            for part, model in (("measure", MeasureSettings), ("continuation", Continuation)):
+                unknown = sorted(set(getattr(ns, part)) - set(model.model_fields))
+                if unknown:
+                    problems.append(f"noise_study.{part}: unknown key(s) {unknown}; allowed: "
+                                    f"{', '.join(model.model_fields)}")
         if problems:
             raise ValueError("; ".join(problems))
         return self
@@ -530,9 +617,10 @@ def reference_markdown() -> str:
     """The key reference of docs/rig-file.md, rendered from the models (kept in step by a test)."""
     sections = [("fmu", FmuSection), ("signals", Signals), ("step", StepSection), ("control", Control),
                 ("parameter", ParameterSection), ("kick", Kick), ("kick.pulse", Pulse), ("kick.drive", Drive),
-                ("on_orbit_start", OnOrbitStart), ("measure", MeasureSettings), ("openloop", OpenLoop),
+                ("on_orbit_start", OnOrbitStart), ("measure", MeasureSettings), ("emulator", Emulator),
+                ("openloop", OpenLoop),
                 ("continuation", Continuation), ("continuation.plot", Plot), ("study", Study),
-                ("study.map", RegionMap), ("study.quick", QuickOverrides)]
+                ("study.map", RegionMap), ("study.quick", QuickOverrides), ("noise_study", NoiseStudy)]
     lines = ["<!-- generated by cbc_master.rig_file.reference_markdown(); edit the models, not this table -->", ""]
     for name, model in sections:
         lines += [f"### [{name}]", ""]
@@ -558,6 +646,6 @@ def placeholders_markdown() -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["CORRECTOR_HELP", "DEFAULT_CORRECTOR", "PLACEHOLDERS", "RigError", "RigFile", "MeasureSettings",
+__all__ = ["CORRECTOR_HELP", "DEFAULT_CORRECTOR", "PLACEHOLDERS", "Emulator", "RigError", "RigFile", "MeasureSettings",
            "build_folder", "cache_root", "expand_placeholders", "package_folder", "parse_rig", "load_rig_file",
            "placeholders_markdown", "reference_markdown"]

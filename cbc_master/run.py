@@ -104,7 +104,7 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
     if corrector is None:
         from .correctors import make_corrector
 
-        corrector = make_corrector(cfg.continuation.corrector)
+        corrector = make_corrector(cfg.continuation.corrector, cfg.continuation)
     journal = Journal(out / "journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"))
     expected = {"rig": cfg.fingerprint(), "fmu": fmu_fingerprint(fmu), "corrector": corrector.name}
     for problem in journal.problems:

@@ -168,7 +168,7 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
         progress(f"separatrix at {cfg.parameter}={V}: initial {st.separatrix_start} in "
                  f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
     orbits = []
-    K = make_corrector(cfg.continuation.corrector).harmonics  # hold as the trace did
+    K = make_corrector(cfg.continuation.corrector, cfg.continuation).harmonics  # hold as the trace did
     wanted = []
     for label, V, kind in st.orbits:
         if kind == "stable":
@@ -243,7 +243,12 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
         "wall_time": time.perf_counter() - t_start, "quick": quick, "corrector": meta["corrector"],
     }
     (out / "numbers.json").write_text(json.dumps(numbers, indent=1, default=float, allow_nan=True))
-    (out / "report.md").write_text(_report(cfg, numbers, points, scale, unit, rig_path, quick, _git_commit(out)))
+    report = _report(cfg, numbers, points, scale, unit, rig_path, quick, _git_commit(out))
+    if (out / "noise_study.md").is_file():  # the noise study's table (cbc-master noise-study) stays in the report
+        from .noise_study import with_noise_section
+
+        report = with_noise_section(report, (out / "noise_study.md").read_text())
+    (out / "report.md").write_text(report)
     progress(f"study written to {out} in {numbers['wall_time']:.0f} s")
     return numbers
 

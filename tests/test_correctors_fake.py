@@ -55,7 +55,7 @@ def problem(unknown: str, centre: float) -> Problem:
 # name -> (tolerance on the unknown, most evaluations)
 CONTRACT = {"seed": (1e-9, 7), "harmonic": (1e-9, 7), "release": (1e-6, 5), "release-harmonic": (1e-6, 5),
             "secant": (2e-5 / 0.8 * 1.01, 6), "release-bisection": (0.1 / 2**9 * 1.01, 11),
-            "bracket": (1e-5, 4)}
+            "bracket": (1e-5, 4), "regression": (1e-5, 4)}
 
 
 @pytest.mark.parametrize("name", sorted(CORRECTORS))
@@ -103,3 +103,58 @@ def test_no_root_near_the_guess_gives_none():
 
     for name in sorted(CORRECTORS):
         assert make_corrector(name).solve(NoRoot(), problem("parameter", 1.32)) is None, name
+
+
+@dataclass
+class NoisyService(FakeService):
+    """The fake with Gaussian noise of known standard deviation on every measured amplitude, stated in
+    the result (A1_sem, R_sem) as a noisy rig's measurement states it."""
+
+    sigma: float = 2e-3
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+
+    def evaluate(self, requests):
+        out = super().evaluate(requests)
+        for r in out:
+            e = self.sigma * float(self.rng.standard_normal())
+            r.A1 += e
+            r.R_mean += e
+            r.A1_sem = r.R_sem = self.sigma
+        return out
+
+
+def test_regression_states_an_uncertainty_that_covers_the_true_root():
+    """Over many noisy solves, the error of the regression corrector's root has the spread it states
+    (value_err), and A1 = A1_target at a parameter root lies within its stated A1_err as often as a
+    normal error should. The true root is known exactly (P*)."""
+    from cbc_master.correctors import RegressionCorrector
+
+    errs, stated, a_errs, a_stated = [], [], [], []
+    for seed in range(120):
+        svc = NoisyService(rng=np.random.default_rng(seed))
+        sol = RegressionCorrector(uncertainty_target=0.004).solve(svc, problem("parameter", 1.31))
+        assert sol is not None and math.isfinite(sol.value_err) and sol.value_err > 0
+        errs.append(sol.value - P_STAR)
+        stated.append(sol.value_err)
+        # at the root the held orbit is the open-loop one: its A1 equals the target A*
+        a_errs.append(sol.A1 - A_STAR)
+        a_stated.append(sol.A1_err)
+        assert svc.cost.evaluations <= 6
+    z = np.array(errs) / np.array(stated)
+    assert 0.7 < float(np.std(z)) < 1.4          # the stated error is the real spread (within sampling)
+    assert np.mean(np.abs(z) <= 2.0) >= 0.9      # ~95 % inside 2 standard errors
+    assert abs(float(np.mean(errs))) < 3 * float(np.std(errs)) / math.sqrt(len(errs))  # no bias
+    za = np.array(a_errs) / np.array(a_stated)
+    assert np.mean(np.abs(za) <= 2.0) >= 0.9
+    # more nodes than the bracket were spent where the bracket alone left A1 too uncertain
+    svc = NoisyService(rng=np.random.default_rng(1))
+    sol = RegressionCorrector(uncertainty_target=1e-9).solve(svc, problem("parameter", 1.31))
+    assert svc.cost.evaluations == 6 and "regression over" in sol.note
+
+
+def test_regression_refuses_a_bad_uncertainty_target():
+    from cbc_master.correctors import RegressionCorrector
+
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="uncertainty_target"):
+            RegressionCorrector(uncertainty_target=bad)
