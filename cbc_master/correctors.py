@@ -373,6 +373,7 @@ class BracketCorrector(Corrector):
     otherwise the harmonic-target mesh, which says so in its note."""
 
     name = "bracket"
+    mesh_fallback = True   # where no sign change is found off a pseudo-arclength line
 
     def __init__(self, harmonics: int = 6, release_until: float = 0.5, max_evals: int = 6):
         self.harmonics, self.release_until, self.max_evals = harmonics, release_until, max_evals
@@ -427,7 +428,7 @@ class BracketCorrector(Corrector):
             if not lo_b <= x <= hi_b or abs(x - c) > 4 * problem.half_width:
                 break
             done += self._evaluate(service, problem, [x])
-        if problem.unknown == "line":
+        if problem.unknown == "line" or not self.mesh_fallback:
             return None
         sol = HarmonicTargetCorrector(self.harmonics).solve(service, problem)
         if sol is not None:
@@ -451,13 +452,30 @@ class RegressionCorrector(BracketCorrector):
     of docs/noisy-rig.md: 2 of 3 holds lost with six harmonics, none with two)."""
 
     name = "regression"
+    mesh_fallback = False   # a cubic through noisy mesh values puts its root wherever the noise does
+    #: a point whose A1 is less certain than this fraction of it is no point (the noise hides it)
+    give_up = 0.1
 
     def __init__(self, harmonics: int = 2, release_until: float = 0.5, max_evals: int = 6, max_nodes: int = 6,
-                 uncertainty_target: float = 0.005):
+                 uncertainty_target: float = 0.005, zero_problem: str = "amplitude"):
         super().__init__(harmonics, release_until, max_evals)
         if not (math.isfinite(uncertainty_target) and uncertainty_target > 0):
             raise ValueError(f"uncertainty_target={uncertainty_target!r} out of range: must be finite and > 0")
-        self.max_nodes, self.uncertainty_target = max_nodes, uncertainty_target
+        if zero_problem not in ("amplitude", "control"):
+            raise ValueError(f"zero_problem={zero_problem!r}: must be 'amplitude' or 'control'")
+        self.max_nodes, self.uncertainty_target, self.zero_problem = max_nodes, uncertainty_target, zero_problem
+
+    def phi(self, A1_target: float, result) -> float:
+        """``control``: the radial error the control's first harmonic says the target has. Why: it is
+        linear in the measured signals, so white sensor noise averages out of it, while the mean radius
+        of a noisy orbit is biased upwards by the noise (by sigma^2 / 2R), which makes the held orbit's
+        control invasive by that much exactly where the amplitude is small."""
+        if self.zero_problem == "control":
+            return result.control_error
+        return super().phi(A1_target, result)
+
+    def sem(self, result) -> float:
+        return result.control_error_sem if self.zero_problem == "control" else super().sem(result)
 
     def solve(self, service: EvaluationService, problem: Problem) -> Solution | None:
         sol = super().solve(service, problem)
@@ -483,6 +501,8 @@ class RegressionCorrector(BracketCorrector):
         if fit is None:  # the line does not hold (Phi bends, or noise swamps it): keep the bracket
             sol.released = nodes
             return sol
+        if fit.A1_err > self.give_up * abs(fit.A1):
+            return None
         # the orbit's other measures come from the two nodes nearest the root on either side
         below = [(x, r) for x, r in nodes if x <= fit.x and r.settled]
         above = [(x, r) for x, r in nodes if x > fit.x and r.settled]
@@ -512,5 +532,5 @@ def make_corrector(name: str, settings=None) -> Corrector:
     if name not in CORRECTORS:
         raise ValueError(f"corrector {name!r} not one of {sorted(CORRECTORS)}")
     if name == "regression" and settings is not None:
-        return RegressionCorrector(uncertainty_target=settings.uncertainty_target)
+        return RegressionCorrector(uncertainty_target=settings.uncertainty_target, zero_problem=settings.zero_problem)
     return CORRECTORS[name]()

@@ -92,6 +92,8 @@ class EvalResult:
     top: float = math.nan         # mean largest angle per period (the orbit's turning point)
     A1_sem: float = math.nan      # standard error of A1 (and of R_mean) from the window's period-to-period
     R_sem: float = math.nan       # scatter (measure.mean_sem); what the noise leaves uncertain
+    control_error: float = math.nan      # the target's radial error read from the control's first harmonic,
+    control_error_sem: float = math.nan  # (kp u_psi + kd omega u_rate) / (kp^2 + (kd omega)^2), and its s.e.
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -354,7 +356,11 @@ def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:
     def mean(attr):
         return float(np.mean([getattr(p, attr) for p in window]))
 
-    sems = dict(A1_sem=mean_sem([p.A1 for p in window]), R_sem=mean_sem([p.R_mean for p in window]))
+    kp, kd = rig.cfg.kp, rig.cfg.kd
+    delta = [(kp * p.u_psi + kd * p.omega * p.u_rate) / (kp * kp + (kd * p.omega) ** 2) if kp or kd else math.nan
+             for p in window]
+    sems = dict(A1_sem=mean_sem([p.A1 for p in window]), R_sem=mean_sem([p.R_mean for p in window]),
+                control_error=float(np.mean(delta)), control_error_sem=mean_sem(delta))
     recs = {}
     for j, name in enumerate(rig.record_names):
         vals = [p.records[j] for p in window]

@@ -39,7 +39,8 @@ class PointError:
     A1: float
     distance: float        # relative distance to the clean branch: min of hypot(dA1 / A1, dparameter / parameter)
     error_at_parameter: float  # |A1 - A1_clean| / A1_clean at the same parameter (nearest piece); nan: not covered
-    inside: bool           # the clean branch passes through the point's box of 2 stated standard errors
+    inside: bool           # the clean branch passes through the point's box of 2 stated standard errors (A1 widened
+                           # by twice the clean branch's own interpolation error)
     stability: str
 
 
@@ -52,27 +53,43 @@ def _pieces(reference: list[PointRecord]) -> list[np.ndarray]:
 
 
 def _dense(line: np.ndarray, n: int = 400) -> np.ndarray:
-    """Points along the polyline, n per segment (the distances below are to within 1/n of a segment)."""
+    """Points along the polyline, n per segment (the distance below is to within 1/n of a segment)."""
     t = np.linspace(0.0, 1.0, n, endpoint=False)[:, None]
     segs = [line[i] + t * (line[i + 1] - line[i]) for i in range(len(line) - 1)]
     return np.vstack(segs + [line[-1:]])
 
 
-def _interpolation_error(line: np.ndarray) -> np.ndarray:
-    """Per dense point, the reference's own uncertainty between its points: the difference between
-    each segment and the parabola through it and the next point (in A1)."""
-    errs = []
-    t = np.linspace(0.0, 1.0, 400, endpoint=False)
+def _interpolation_error(line: np.ndarray, i: int) -> float:
+    """The reference's own uncertainty on segment i: the largest difference between the segment and
+    the parabola through it and the next point (the previous one at the end), in A1."""
+    j = i + 2 if i + 2 < len(line) else i - 1
+    xs = [line[i][0], line[i + 1][0], line[j][0]] if j >= 0 else []
+    if len(set(xs)) < 3:
+        return 0.0
+    c = np.polyfit(xs, [line[i][1], line[i + 1][1], line[j][1]], 2)
+    t = np.linspace(0.0, 1.0, 21)
+    seg = line[i] + t[:, None] * (line[i + 1] - line[i])
+    return float(np.max(np.abs(np.polyval(c, seg[:, 0]) - seg[:, 1])))
+
+
+def _through_box(line: np.ndarray, p: float, A: float, hp: float, hA: float) -> bool:
+    """Does the polyline pass through the box |parameter - p| <= hp, |A1 - A| <= hA + its own
+    interpolation error? Exact per segment: A1 is linear along it."""
     for i in range(len(line) - 1):
-        j = i + 2 if i + 2 < len(line) else i - 1
-        seg = line[i] + t[:, None] * (line[i + 1] - line[i])
-        e = np.zeros(len(t))
-        xs = [line[i][0], line[i + 1][0], line[j][0]] if j >= 0 else []
-        if len(set(xs)) == 3:
-            ys = [line[i][1], line[i + 1][1], line[j][1]]
-            e = np.abs(np.polyval(np.polyfit(xs, ys, 2), seg[:, 0]) - seg[:, 1])
-        errs.append(e)
-    return np.concatenate(errs + [np.zeros(1)])
+        (p0, a0), (p1, a1) = line[i], line[i + 1]
+        h = hA + 2.0 * _interpolation_error(line, i)
+        if p0 == p1:
+            if abs(p0 - p) <= hp and min(a0, a1) - h <= A <= max(a0, a1) + h:
+                return True
+            continue
+        t0, t1 = sorted(((p - hp - p0) / (p1 - p0), (p + hp - p0) / (p1 - p0)))
+        t0, t1 = max(t0, 0.0), min(t1, 1.0)
+        if t0 > t1:
+            continue
+        e0, e1 = a0 + t0 * (a1 - a0) - A, a0 + t1 * (a1 - a0) - A
+        if e0 * e1 <= 0 or min(abs(e0), abs(e1)) <= h:
+            return True
+    return False
 
 
 def branch_errors(points: list[PointRecord], reference: list[PointRecord]) -> list[PointError]:
@@ -80,21 +97,20 @@ def branch_errors(points: list[PointRecord], reference: list[PointRecord]) -> li
     parameter, and whether the clean branch passes through the point's box of twice its stated standard
     errors in parameter and A1 (widened by the clean branch's interpolation error)."""
     pieces = _pieces(reference)
-    dense = [(_dense(line), _interpolation_error(line)) for line in pieces]
+    dense = [_dense(line) for line in pieces]
     out = []
     for q in sorted((p for p in points if p.branch == "cbc"), key=lambda p: p.seq):
         sA = q.A1_err if math.isfinite(q.A1_err) else 0.0
         sp = q.parameter_err if math.isfinite(q.parameter_err) else 0.0
-        dist, inside, at_p = math.inf, False, math.inf
-        for D, e in dense:
-            dp, dA = D[:, 0] - q.parameter, D[:, 1] - q.A1
-            dist = min(dist, float(np.min(np.hypot(dA / q.A1, dp / q.parameter))))
-            inside = inside or bool(np.any((np.abs(dp) <= 2 * sp + 1e-12) & (np.abs(dA) <= 2 * np.hypot(sA, e))))
-            line = D[:-1], D[1:]
-            spans = (line[0][:, 0] - q.parameter) * (line[1][:, 0] - q.parameter) <= 0
-            spans &= line[0][:, 0] != line[1][:, 0]
+        dist = min(float(np.min(np.hypot((D[:, 1] - q.A1) / q.A1, (D[:, 0] - q.parameter) / q.parameter)))
+                   for D in dense) if dense else math.inf
+        inside = any(_through_box(line, q.parameter, q.A1, 2 * sp, 2 * sA) for line in pieces)
+        at_p = math.inf
+        for line in pieces:
+            a, b = line[:-1], line[1:]
+            spans = ((a[:, 0] - q.parameter) * (b[:, 0] - q.parameter) <= 0) & (a[:, 0] != b[:, 0])
             if spans.any():
-                a, b = line[0][spans], line[1][spans]
+                a, b = a[spans], b[spans]
                 A = a[:, 1] + (b[:, 1] - a[:, 1]) * (q.parameter - a[:, 0]) / (b[:, 0] - a[:, 0])
                 at_p = min(at_p, float(np.min(np.abs(q.A1 - A) / np.abs(A))))
         out.append(PointError(q.parameter, q.A1, dist, at_p if math.isfinite(at_p) else math.nan, inside,

@@ -338,6 +338,10 @@ class Continuation(Section):
     certificate_min_rate: NonNegative = _unit("1/s", "net release growth rates below this are noise", default=0.0)
     certificate_sides: Literal[1, 2] = _unit("", "releases that must agree for a verdict: 1 (the other side may be "
                                              "within the noise) or 2 (noisy rigs: both sides)", default=1)
+    zero_problem: Literal["amplitude", "control"] = _unit(
+        "", "corrector regression: `amplitude` (Phi = target - mean radius of the held orbit) or `control` (the "
+            "radial error read from the control's first harmonic: linear in the measurement, so unbiased by "
+            "sensor noise)", default="amplitude")
     uncertainty_target: Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(1)] = _unit(
         "1", "corrector regression: add held orbits until a point's A1 has this standard error, fraction of A1",
         default=0.005)

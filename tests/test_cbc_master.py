@@ -113,23 +113,31 @@ def test_fmu_without_state_support_runs_on_and_refuses_parallel(tmp_path):
 
 
 # ---- journal and resume -----------------------------------------------------------------------
-def test_killed_run_resumes_to_the_same_branch(hopf_fmu, tmp_path):
-    rig = small_rig(tmp_path, hopf_fmu)
-    ref_out = tmp_path / "ref"
-    run_trace(RigConfig.from_toml(rig), hopf_fmu, ref_out, progress=lambda m: None)
-    n_ref = (ref_out / "journal.jsonl").read_text().count('"kind": "eval"')
-    out = tmp_path / "killed"
+def kill_midway(rig: Path, out: Path, n_ref: int) -> list[str]:
+    """Start ``cbc-master trace`` and kill -9 it once its journal holds half of `n_ref` evaluations
+    (after the sweep and some CBC evaluations); returns the command (to resume with)."""
     cmd = [sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(rig), "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     journal = out / "journal.jsonl"
     deadline = time.time() + 120
-    while time.time() < deadline:  # kill mid-branch: after the sweep and some CBC evaluations
+    while time.time() < deadline:
         if journal.exists() and journal.read_text().count('"kind": "eval"') >= n_ref // 2:
             break
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "branch.json").exists()
+    return cmd
+
+
+def test_killed_run_resumes_to_the_same_branch(hopf_fmu, tmp_path):
+    rig = small_rig(tmp_path, hopf_fmu)
+    ref_out = tmp_path / "ref"
+    run_trace(RigConfig.from_toml(rig), hopf_fmu, ref_out, progress=lambda m: None)
+    n_ref = (ref_out / "journal.jsonl").read_text().count('"kind": "eval"')
+    out = tmp_path / "killed"
+    cmd = kill_midway(rig, out, n_ref)
+    journal = out / "journal.jsonl"
     n_before = journal.read_text().count('"kind": "eval"')
     assert subprocess.run(cmd + ["--resume"], capture_output=True).returncode == 0
     assert branch_numbers(out) == branch_numbers(ref_out)
