@@ -24,8 +24,10 @@ import numpy as np
 from .journal import Journal
 from .records import PointRecord, read_branch, write_atomic
 from .rig import RigConfig, RigError
+from .rig_file import parse_rig
 from .run import run_trace, stderr_progress
 from .service import EvaluationService
+from .study import ensure_fmu, separatrices
 
 REPORT_START = "<!-- noise-study: written by cbc-master noise-study -->"
 REPORT_END = "<!-- /noise-study -->"
@@ -135,8 +137,6 @@ def noisy_config(cfg: RigConfig, level: float, disturbance_rms: float | None) ->
     doc["continuation"].update(ns.continuation)
     doc["study"] = None
     doc["noise_study"] = None
-    from .rig_file import parse_rig
-
     out = RigConfig(parse_rig(doc, f"{cfg.source} [noise_study] level {level:g}"), cfg.source)
     out.fmu = cfg.fmu
     return out
@@ -164,8 +164,6 @@ def noise_study(rig_path: str | Path, out: str | Path = "results", reference: st
                 overwrite: bool = False, progress: Callable[[str], None] = stderr_progress) -> dict:
     """Trace the branch at each noise level into ``out/noise/level-X/`` and compare with the clean branch
     (``reference``: a branch.json, default ``out/run/branch.json`` from ``reproduce``)."""
-    from .study import ensure_fmu, separatrices
-
     t0 = time.perf_counter()
     cfg = RigConfig.from_toml(rig_path)
     ns = cfg.file.noise_study
@@ -202,7 +200,7 @@ def noise_study(rig_path: str | Path, out: str | Path = "results", reference: st
         errs = branch_errors(pts, ref_points)
         sep = []
         if ns.separatrix and cfg.study is not None and cfg.study.separatrix_parameters:
-            sep = _separatrix(noisy, fmu, cfg, pts, where, resume, overwrite, workers, separatrices)
+            sep = _separatrix(noisy, fmu, cfg, pts, where, resume, overwrite, workers)
         results.append(_summary(level, noisy, meta, pts, errs, plant, sep))
         r = results[-1]
         progress(f"noise level {level:g}: {r['points']} CBC points, lowest unstable A1 {r['lowest_unstable_A1']:.4g}, "
@@ -230,7 +228,7 @@ def with_noise_section(report: str, table: str) -> str:
     return report.rstrip("\n") + "\n\n" + block
 
 
-def _separatrix(noisy: RigConfig, fmu, cfg: RigConfig, pts, where: Path, resume, overwrite, workers, separatrices):
+def _separatrix(noisy: RigConfig, fmu, cfg: RigConfig, pts, where: Path, resume, overwrite, workers) -> list[dict]:
     """The seed's open-loop experiment on the noisy rig: bisect the initial rate between decay and
     reaching the stable cycle (each run sees its own noise)."""
     st = cfg.study
