@@ -181,7 +181,9 @@ def noise_study(rig_path: str | Path, out: str | Path = "results", reference: st
         raise RigError([f"reference branch {ref_path}: not found (run `cbc-master reproduce` first, or pass "
                         "--reference BRANCH.json)"])
     _, ref_points = read_branch(ref_path)
-    fmu = ensure_fmu(cfg, progress)
+    fmu = ensure_fmu(cfg, progress) if cfg.study is not None else Path(cfg.fmu or "")
+    if not fmu.is_file():
+        raise RigError([f"FMU {fmu}: not found (set [fmu] path in the rig file)"])
     c = cfg.continuation
     d_rms = None
     plant = _plant_rms_at(ref_points, c.start)
