@@ -158,3 +158,35 @@ def test_the_control_zero_problem_reads_the_amplitude_error_from_the_pd_law(hopf
         assert abs(d) > 1e-3
         assert r.control_error == pytest.approx(d, rel=0.05)
     rig.close()
+
+
+def test_noise_study_command_on_the_example_plant(hopf_fmu, tmp_path, capsys):
+    """`cbc-master noise-study` on a plant we did not tune it for: one level, the clean branch as the
+    reference, the table and the report section written, the figures made; a bad level is refused
+    before any work."""
+    from cbc_master import cli
+
+    clean = small_rig(tmp_path, hopf_fmu)
+    run_trace(RigConfig.from_toml(clean), hopf_fmu, tmp_path / "out" / "run", progress=quiet)
+    rig = tmp_path / "study.toml"
+    rig.write_text(clean.read_text() + """
+[noise_study]
+levels = [1.0]
+emulator = { seed = 2, angle_noise = 2e-3, disturbance_rms = 0.02, latency = 1, rate = "measured", rate_noise = 5e-3 }
+measure = { tol_sigma = 3.0, sem_relative = 0.01, rate_hysteresis = 0.02 }
+continuation = { corrector = "regression", zero_problem = "control", certificate_sides = 2 }
+""")
+    (tmp_path / "out" / "report.md").write_text("# report\n\ntext\n")
+    code = cli.main(["noise-study", "--rig", str(rig), "--out", str(tmp_path / "out"), "--workers", "1",
+                     "--levels", "0"])
+    assert code == 2 and "--levels [0.0]" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "noise").exists()
+    assert cli.main(["noise-study", "--rig", str(rig), "--out", str(tmp_path / "out"), "--workers", "1"]) == 0
+    doc = json.loads((tmp_path / "out" / "noise_study.json").read_text())
+    (level,) = doc["levels"]
+    assert level["points"] >= 3 and level["covered"] >= 1 and level["max_distance"] < 0.03
+    assert (tmp_path / "out" / "noise_study.png").stat().st_size > 10_000
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert report.startswith("# report\n\ntext\n") and "## Noise study" in report
+    table = (tmp_path / "out" / "noise_study.md").read_text()
+    assert table in report and "| 1 |" in table
