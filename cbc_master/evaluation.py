@@ -115,7 +115,7 @@ class Evaluator:
         self.rig = rig
         self._anchors: OrderedDict[Anchor, object] = OrderedDict()
         self.cache_size = cache_size
-        self.anchor_sim_time = 0.0
+        self.anchor_steps = 0                   # steps of anchor runs (the service counts those, once each)
         self.restarts = 0                       # new instances made to change a fixed parameter
 
     # ---- starts ---------------------------------------------------------------------------------
@@ -221,9 +221,9 @@ class Evaluator:
             else:
                 self._restart_near(a.parameter, a.A1, a.A0, a.omega)
             ctl = PhaseLockedPD(rig.cfg.kp, rig.cfg.kd, a.A1, a.A0, a.omega, shape=[0.0] * (2 * a.harmonics))
-            t0 = rig.sim_time
+            n0 = rig.steps
             _run(rig, ctl, a.duration, None, harmonics=a.harmonics)
-            self.anchor_sim_time += rig.sim_time - t0
+            self.anchor_steps += rig.steps - n0
             cached = (rig.snapshot(), list(ctl.shape))
             self._anchors[a] = cached
             while len(self._anchors) > self.cache_size:
@@ -241,7 +241,12 @@ class Evaluator:
     def evaluate(self, req: EvalRequest) -> EvalResult:
         rig = self.rig
         w0 = time.perf_counter()
-        sim0 = rig.sim_time - self.anchor_sim_time  # anchors are counted by the service, once each
+        start = (rig.steps - self.anchor_steps, rig.odd_time)  # anchors are counted by the service, once each
+
+        def simulated() -> float:
+            """Seconds this evaluation simulated: counted in steps, so exact whatever ran before it."""
+            return (rig.steps - self.anchor_steps - start[0]) * rig.cfg.dt + (rig.odd_time - start[1])
+
         r0 = self.restarts
         rig.reseed("request", req.key())
         try:
@@ -256,7 +261,7 @@ class Evaluator:
                 gate = gate.model_copy(update=dict(window=int(w), tol_amplitude=tol_a, tol_omega=tol_w, max_time=tmax))
             tracker, verdict = _run(rig, ctl, gate.max_time, gate, harmonics=req.harmonics)
         except (FMUStepError, ValueError) as e:
-            sim = rig.sim_time - self.anchor_sim_time - sim0
+            sim = simulated()
             rig.close()
             self._anchors.clear()
             res = EvalResult.failed(str(e), sim, time.perf_counter() - w0)
@@ -281,7 +286,7 @@ class Evaluator:
                 res.release_lengths = [p.period for p in tr.periods]
             except FMUStepError as e:
                 res.error = f"release probe: {e}"
-        res.sim_time = rig.sim_time - self.anchor_sim_time - sim0
+        res.sim_time = simulated()
         res.wall_time = time.perf_counter() - w0
         res.restarts = self.restarts - r0
         return res

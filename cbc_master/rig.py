@@ -208,7 +208,8 @@ class Rig:
         self.vr_torque = [f.vr(n) for n in self.torque_names]
         self.active = False
         self.applied = 0.0    # the input the plant received in the last step (after the emulated actuator)
-        self.sim_time = 0.0  # simulated seconds of every step this rig made (cost accounting)
+        self.steps = 0        # communication steps of length dt this rig made (cost accounting: exact, so
+        self.odd_time = 0.0   # an evaluation's cost does not depend on what ran before it); other steps' time
         #: a tunable parameter is set between steps; a fixed one needs a new instance per value
         self.tunable = f.variables[cfg.parameter].variability == "tunable"
         self.value: float | None = None  # the parameter value of the running instance
@@ -291,7 +292,10 @@ class Rig:
         self.applied = torque
         self.fmu.set_reals(self.vr_in, [torque])
         self.fmu.do_step(dt)
-        self.sim_time += dt
+        if dt == self.cfg.dt:
+            self.steps += 1
+        else:
+            self.odd_time += dt
 
     def record(self) -> list[float]:
         """Values of the record outputs (Booleans as 0/1)."""
@@ -309,6 +313,11 @@ class Rig:
             return math.nan
         vals = self.fmu.get_reals(self.vr_torque)
         return float(sum(w * x for w, x in zip(self.torque_weights, vals)))
+
+    @property
+    def sim_time(self) -> float:
+        """Simulated seconds of every step this rig made."""
+        return self.steps * self.cfg.dt + self.odd_time
 
     def close(self) -> None:
         if self.active:

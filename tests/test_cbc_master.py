@@ -154,6 +154,23 @@ def test_parallel_and_serial_runs_give_identical_branches(hopf_fmu, tmp_path):
     assert len(branch_numbers(tmp_path / "serial")) >= 5
 
 
+def test_an_evaluations_cost_does_not_depend_on_what_ran_before(hopf_fmu, tmp_path):
+    """The simulated seconds of an evaluation are counted in steps: bit for bit the same on a fresh
+    instance and on one that has run for a while (a worker's history must not reach the results)."""
+    from cbc_master.evaluation import EvalRequest, Evaluator
+    from cbc_master.rig import Rig
+
+    cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    req = EvalRequest(-0.5, 0.0, 0.0, 1.0, control=False, kick=True, gate=cfg.openloop.gate)
+    fresh = Evaluator(Rig(cfg)).evaluate(req)
+    busy = Evaluator(Rig(cfg))
+    for mu in (-0.55, -0.6, -0.45):
+        busy.evaluate(EvalRequest(mu, 0.0, 0.0, 1.0, control=False, kick=True, gate=cfg.openloop.gate))
+    again = busy.evaluate(req)
+    assert again.sim_time == fresh.sim_time and fresh.sim_time > 0
+    assert fresh.sim_time == round(fresh.sim_time / cfg.dt) * cfg.dt  # a whole number of steps
+
+
 # ---- the tyre ---------------------------------------------------------------------------------
 def test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed(tyre_fmu, tmp_path):
     from cbc_master.continuation import enter_unstable_branch, open_loop_sweep
