@@ -141,7 +141,9 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                 "parameter_path": path, "restarts": service.cost.restarts,
                 "evaluations": service.cost.evaluations, "sim_time": service.cost.sim_time,
                 "replayed": service.cost.replayed, "journal_problems": journal.problems,
-                "wall_time": time.perf_counter() - t0}
+                "wall_time": time.perf_counter() - t0,
+                # every setting the branch was made with (the emulated rig's among them), by content
+                "rig_settings": cfg.file.model_dump(mode="json")}
 
     try:
         stable, lost, failure = run_sweep(service, journal, progress)

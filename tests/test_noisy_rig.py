@@ -55,6 +55,7 @@ def test_noisy_branch_is_deterministic_and_agrees_with_the_reference_within_its_
     run_trace(other, hopf_fmu, tmp_path / "other", progress=quiet)
     assert branch_numbers(tmp_path / "other") != serial  # the noise acts, and the seed fixes it
     doc = json.loads((tmp_path / "serial" / "branch.json").read_text())
+    assert doc["meta"]["rig_settings"]["emulator"] == rig.file.emulator.model_dump(mode="json")  # on record
     cbc = [PointRecord(**p) for p in doc["points"] if p["branch"] == "cbc"]
     assert len(cbc) >= 3
     for p in cbc:
