@@ -56,9 +56,14 @@ class EvalRequest:
     harmonics: int = 0            # K > 0: shape-matched target with K harmonics (control.py)
     start_values: tuple[tuple[str, float], ...] = ()  # a cold start with these start values (with kick:
                                                       # on top of the [kick] ones)
+    decided_outside: tuple[float, float] | None = None  # (lo, hi): end the run once a period's A1 is below lo
+                                                        # or above hi (the outcome is decided)
 
     def key(self) -> str:
-        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()
+        d = asdict(self)
+        if d["decided_outside"] is None:  # keys of requests without it are those of before it existed
+            del d["decided_outside"]
+        return hashlib.sha1(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
 @dataclass
@@ -259,7 +264,8 @@ class Evaluator:
             if req.gate is not None:
                 w, tol_a, tol_w, tmax = req.gate
                 gate = gate.model_copy(update=dict(window=int(w), tol_amplitude=tol_a, tol_omega=tol_w, max_time=tmax))
-            tracker, verdict = _run(rig, ctl, gate.max_time, gate, harmonics=req.harmonics)
+            tracker, verdict = _run(rig, ctl, gate.max_time, gate, harmonics=req.harmonics,
+                                    band=req.decided_outside)
         except (FMUStepError, ValueError) as e:
             sim = simulated()
             rig.close()
@@ -298,10 +304,11 @@ def steps_for(duration: float, dt: float) -> int:
 
 
 def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0,
-         leave: tuple[float, float] | None = None):
+         leave: tuple[float, float] | None = None, band: tuple[float, float] | None = None):
     """Closed (or open) loop for at most `duration`; stops early when the gate says settled, or,
     with ``leave = (A_held, fraction)``, after two periods once A1 has moved from A_held by more than
-    that fraction of it.
+    that fraction of it, or, with ``band = (lo, hi)``, from the fourth period on once two periods in a row
+    lie below lo or above hi.
 
     After each whole period an enabled controller's target follows the measurement (fixed points):
     A0, omega and, for a shape-matched target, the harmonics of the orbit's polar radius.
@@ -340,10 +347,18 @@ def _run(rig: Rig, ctl: PhaseLockedPD, duration: float, gate, harmonics: int = 0
                     if not sem:
                         break
                     settled_from = len(tracker.periods) - len(verdict.window)
+            if band is not None and len(tracker.periods) >= 4 and _outside(tracker.periods[-2:], band):
+                break
             if leave is not None and len(tracker.periods) >= 2 and abs(st.A1 - leave[0]) > leave[1] * leave[0]:
                 break
         rig.step(u, dt)
     return tracker, verdict
+
+
+def _outside(periods, band: tuple[float, float]) -> bool:
+    """Both periods' A1 on the same side outside [lo, hi] (one period may still be a transient)."""
+    lo, hi = band
+    return all(p.A1 < lo for p in periods) or all(p.A1 > hi for p in periods)
 
 
 def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:

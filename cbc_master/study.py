@@ -72,17 +72,28 @@ def linear_boundary(cfg: RigConfig) -> dict:
 
 
 def separatrices(service: EvaluationService, cases: list[tuple[float, float]], start_name: str, lo: float,
-                 hi: float, duration: float, bisections: int) -> list[dict]:
+                 hi: float, duration: float, bisections: int, unstable: dict[float, float] | None = None) -> list[dict]:
     """At each (parameter, stable A1) of `cases`, bisect the initial value `start_name` between a run
     that decays and one that reaches the stable cycle (the seed's experiment, Sect. 4.2).
 
     Every run is a cold start from its start values, so the bisections of all cases advance
-    together, one batch per round (parallel with workers; journaled, so a resumed study replays)."""
+    together, one batch per round (parallel with workers; journaled, so a resumed study replays).
+    With the unstable cycle's A1 at a parameter (`unstable`, from the CBC branch) a run there ends
+    as soon as two periods lie well inside it (below half its A1) or well outside it (three quarters of
+    the way to the stable one): the outcome is then decided, the rest of the run only confirms it."""
     gate = (4, 1e-9, 1e-9, duration)  # never 'settled': run the full duration, judge the end
+    unstable = unstable or {}
+
+    def band(p: float, A_s: float) -> tuple[float, float] | None:
+        A_u = unstable.get(p, math.nan)
+        if not (math.isfinite(A_u) and 0 < A_u < A_s):
+            return None
+        return (0.5 * A_u, A_u + 0.75 * (A_s - A_u))
 
     def grows(pairs: list[tuple[float, float, float]]) -> list[bool]:
-        reqs = [EvalRequest(p, 0.0, 0.0, 1.0, control=False, gate=gate, start_values=((start_name, w),))
-                for p, _, w in pairs]
+        reqs = [EvalRequest(p, 0.0, 0.0, 1.0, control=False, gate=gate, start_values=((start_name, w),),
+                            decided_outside=band(p, A_s))
+                for p, A_s, w in pairs]
         return [r.periods > 0 and r.A1 > 0.5 * A_s for (_, A_s, _), r in zip(pairs, service.evaluate(reqs))]
 
     ends = grows([(p, A_s, w) for p, A_s in cases for w in (lo, hi)])
@@ -160,7 +171,8 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     cases = [(V, _interp(stable, V, "A1")) for V in st.separatrix_parameters]
     cases = [(V, A_s) for V, A_s in cases if math.isfinite(A_s)]
     lo, hi = st.separatrix_range
-    sep = separatrices(service, cases, st.separatrix_start, lo, hi, st.separatrix_time, st.separatrix_bisections)
+    sep = separatrices(service, cases, st.separatrix_start, lo, hi, st.separatrix_time, st.separatrix_bisections,
+                       unstable={V: _interp(unstable, V, "A1") for V, _ in cases})
     for r in sep:
         V = r["parameter"]
         r["cbc_A1"] = _interp(unstable, V, "A1")

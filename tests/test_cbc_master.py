@@ -200,3 +200,27 @@ def test_dask_cluster_gives_the_same_results_as_serial(hopf_fmu):
     serial = s.evaluate(reqs)
     s.close()
     assert [r.A1 for r in on_cluster] == [r.A1 for r in serial]
+
+
+def test_separatrix_runs_end_once_decided_with_the_same_outcome(hopf_fmu, tmp_path):
+    """The seed's separatrix bisection, with runs ended as soon as two periods lie well inside or well
+    outside the unstable cycle, brackets the critical initial rate exactly as full-length runs do, for
+    less simulated time; and the bracket holds the unstable cycle's rate amplitude (shooting reference)."""
+    from cbc_master.study import separatrices
+
+    cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    mu = -0.5
+    (A_u, w_u), (A_s, _) = hopf_reference.cycles(mu)[:2]
+    spent, found = [], []
+    for i, unstable in enumerate((None, {mu: A_u})):
+        (tmp_path / f"s{i}").mkdir()
+        journal = Journal(tmp_path / f"s{i}" / "journal.jsonl")
+        service = EvaluationService(cfg, hopf_fmu, journal)
+        found.append(separatrices(service, [(mu, A_s)], "v", 0.0, 8.0, 20.0, 6, unstable=unstable))
+        spent.append(service.cost.sim_time)
+        service.close()
+        journal.close()
+    assert found[0] == found[1] and found[0][0]["bracketed"]
+    assert spent[1] < 0.7 * spent[0]
+    lo, hi = found[0][0]["lo"], found[0][0]["hi"]
+    assert lo <= A_u * w_u * 1.15 and hi >= A_u * w_u * 0.85  # the critical rate is near the cycle's rate amplitude
