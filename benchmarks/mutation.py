@@ -29,7 +29,11 @@ Cost (2 cores, mutmut 3.10, commit a2f5f99): generating the 5071 mutants ~75 s, 
 (the FMU-path functions, several seconds of simulation per mutant) would have taken well over the
 40 minutes aimed at, so a complete run is a job of 1-2 hours. Re-test chosen mutants with --keep NAME ...
 
-Test selection: a FAST subset (each test at most a few seconds). Left out on purpose:
+Test selection: a FAST subset (each test at most a few seconds): TESTS below, plus
+tests/test_mutation_survivors.py and every tests/test_mutants_*.py, copied from the working tree
+given by --tests-from (default --source), so they need not be committed. Adding or removing such a
+file changes the selection and mutmut then starts from scratch; editing one only re-tests the
+survivors of the functions its tests reach (mutmut 3.10 hashes the test files). Left out on purpose:
 the slow FMU runs (kill -9 and resume, parallel = serial, Dask, the tyre smoke run, the known-answer
 sweep, the unbiased-corrector studies, kill at random moments), each tens of seconds per mutant.
 Tests that start ``python -m cbc_master.cli`` in a subprocess do run the mutant (mutmut hands it on
@@ -61,6 +65,13 @@ SLOW = [  # deselected from the files below (seconds each, under mutmut's trampo
     "tests/test_cbc_master.py::test_dask_cluster_gives_the_same_results_as_serial",
     "tests/test_cbc_master.py::test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed",
 ]
+# fail in any clone, mutant or not: shimmy_fmu and tyre_caster (the packages of fmu_src/) resolve
+# through the editable install to the working tree's fmu_src/, not the clone's, which these assert
+CLONE_FAILS = [
+    "tests/test_rig_file.py::test_the_tyre_rig_builds_into_the_checkouts_build_folder",
+    "tests/test_rig_file.py::test_placeholders_expand_and_unknown_ones_are_refused",
+    "tests/test_rig_file.py::test_reproduce_defaults_to_the_packaged_tyre_rig_file",
+]
 TESTS = [
     "tests/test_certificate.py",
     "tests/test_correctors_fake.py",
@@ -70,6 +81,13 @@ TESTS = [
     "tests/test_run_safety.py::test_journal_lock_is_released_on_close",
 ]
 SURVIVOR_TESTS = "tests/test_mutation_survivors.py"  # tests written against the survivors of the first run
+MUTANT_TESTS = "tests/test_mutants_*.py"  # per-module tests written against later survivors (all of them, sorted)
+
+
+def survivor_test_files(tree: Path) -> list[str]:
+    """The survivor-test files present in ``tree``: SURVIVOR_TESTS and every MUTANT_TESTS match, sorted."""
+    files = [SURVIVOR_TESTS] if (tree / SURVIVOR_TESTS).exists() else []
+    return files + sorted(str(p.relative_to(tree)) for p in tree.glob(MUTANT_TESTS))
 
 
 def toml_list(xs: list[str]) -> str:
@@ -78,9 +96,9 @@ def toml_list(xs: list[str]) -> str:
 
 def mutmut_config(include_reporting: bool, survivor_tests: bool, clone: Path) -> str:
     selection = list(TESTS)
-    if survivor_tests and (clone / SURVIVOR_TESTS).exists():
-        selection.append(SURVIVOR_TESTS)
-    for t in SLOW:
+    if survivor_tests:
+        selection += survivor_test_files(clone)
+    for t in SLOW + CLONE_FAILS:
         selection += ["--deselect", t]
     return "\n".join([
         "",
@@ -96,15 +114,17 @@ def mutmut_config(include_reporting: bool, survivor_tests: bool, clone: Path) ->
 
 
 def setup_clone(clone: Path, source: Path, keep: bool, include_reporting: bool, survivor_tests: bool,
-                commit: str | None = None) -> None:
+                commit: str | None = None, tests_from: Path | None = None) -> None:
     if clone.exists() and not keep:
         shutil.rmtree(clone)
     if not clone.exists():
         subprocess.run(["git", "clone", "-q", str(source), str(clone)], check=True)
         if commit:
             subprocess.run(["git", "-C", str(clone), "checkout", "-q", commit], check=True)
-    if survivor_tests and (source / SURVIVOR_TESTS).exists():  # may not be committed yet: take the working copy
-        shutil.copy2(source / SURVIVOR_TESTS, clone / SURVIVOR_TESTS)
+    if survivor_tests:  # may not be committed yet: take the working copies (of --tests-from, default --source)
+        tree = tests_from or source
+        for f in survivor_test_files(tree):
+            shutil.copy2(tree / f, clone / f)
     py = clone / "pyproject.toml"
     text = py.read_text()
     text = text.split("\n[tool.mutmut]")[0].rstrip("\n") + "\n"
@@ -172,13 +192,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--include-reporting", action="store_true", help="also mutate plots.py and study.py")
     ap.add_argument("--without-survivor-tests", action="store_true",
                     help=f"leave {SURVIVOR_TESTS} out of the selection (the 'before' ratio)")
+    ap.add_argument("--tests-from", type=Path,
+                    help=f"copy {SURVIVOR_TESTS} and {MUTANT_TESTS} from this working tree into the clone"
+                         " (default: --source); the rest of the clone stays at the commit")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args(argv)
     clone = args.clone.resolve()
 
     if not args.report_only:
         setup_clone(clone, args.source, args.keep, args.include_reporting, not args.without_survivor_tests,
-                    args.commit)
+                    args.commit, args.tests_from)
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children),
                         *args.mutants], cwd=clone, env=env_for(clone))

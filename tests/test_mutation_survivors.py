@@ -92,8 +92,15 @@ def test_cli_defaults(monkeypatch):
     t, r = seen["trace"], seen["reproduce"]
     assert (t["workers"], t["resume"], t["overwrite"], t["fmu"], t["scheduler"], t["corrector"]) == \
         (1, False, False, None, None, None)
-    assert (r["rig"], r["out"], r["workers"], r["quick"], r["resume"], r["overwrite"]) == \
-        ("fmu_src/tyre_caster.rig.toml", "results", 2, False, False, False)
+    assert (r["out"], r["workers"], r["quick"], r["resume"], r["overwrite"]) == ("results", 2, False, False, False)
+    # the tyre rig file of the installed shimmy_fmu (in the checkout fmu_src/), relative to the current
+    # folder when below it (so also where the package resolves to another checkout than this one)
+    import importlib.util
+
+    packaged = (Path(importlib.util.find_spec("shimmy_fmu").submodule_search_locations[0])
+                / "tyre_caster.rig.toml").resolve()
+    assert packaged.is_file() and (Path.cwd() / r["rig"]).resolve() == packaged
+    assert Path(r["rig"]).is_absolute() == (Path.cwd().resolve() not in packaged.parents)
     for argv in ([], ["trace", "--out", "o"], ["trace", "--rig", "r.toml"], ["check"], ["trace", "--rig", "r",
                  "--out", "o", "--workers", "two"], ["trace", "--rig", "r", "--out", "o", "--corrector", "nope"]):
         with pytest.raises(SystemExit):  # a command, --rig and --out are required; workers an int; known correctors
