@@ -446,10 +446,12 @@ class RegressionCorrector(BracketCorrector):
     regression is what CBC on real rigs does. The line's standard errors, widened by its residual
     scatter, are the point's stated uncertainty (PointRecord.parameter_err, A1_err).
 
-    Two target harmonics, not six: on a rig whose rate is derived from a noisy, quantised angle the
-    higher harmonics of the measured orbit are mostly noise, and a target that follows them pushes
-    the held orbit around until the hold is lost (measured on the tyre at the moderate noise level
-    of docs/noisy-rig.md: 2 of 3 holds lost with six harmonics, none with two)."""
+    Fewer target harmonics than the bracket's six (`[continuation] target_harmonics`, default 2): on a
+    rig whose rate is derived from a noisy, quantised angle the higher harmonics of the measured orbit
+    are mostly noise, and a target that follows them pushes the held orbit around until the hold is
+    lost (the tyre at the moderate noise level of docs/noisy-rig.md: 2 of 3 holds lost with six
+    harmonics, none with two; the tyre's noise study uses four, which follow its non-circular
+    full-sliding orbits better)."""
 
     name = "regression"
     mesh_fallback = False   # a cubic through noisy mesh values puts its root wherever the noise does
@@ -532,5 +534,6 @@ def make_corrector(name: str, settings=None) -> Corrector:
     if name not in CORRECTORS:
         raise ValueError(f"corrector {name!r} not one of {sorted(CORRECTORS)}")
     if name == "regression" and settings is not None:
-        return RegressionCorrector(uncertainty_target=settings.uncertainty_target, zero_problem=settings.zero_problem)
+        return RegressionCorrector(harmonics=settings.target_harmonics, uncertainty_target=settings.uncertainty_target,
+                                   zero_problem=settings.zero_problem)
     return CORRECTORS[name]()

@@ -338,6 +338,9 @@ class Continuation(Section):
     certificate_min_rate: NonNegative = _unit("1/s", "net release growth rates below this are noise", default=0.0)
     certificate_sides: Literal[1, 2] = _unit("", "releases that must agree for a verdict: 1 (the other side may be "
                                              "within the noise) or 2 (noisy rigs: both sides)", default=1)
+    target_harmonics: Annotated[int, Strict(), Ge(0), Le(20)] = _unit(
+        "", "corrector regression: harmonics of the shape-matched target (more follow non-circular orbits "
+            "better; on a noisy rig the high ones are noise)", default=2)
     zero_problem: Literal["amplitude", "control"] = _unit(
         "", "corrector regression: `amplitude` (Phi = target - mean radius of the held orbit) or `control` (the "
             "radial error read from the control's first harmonic: linear in the measurement, so unbiased by "
