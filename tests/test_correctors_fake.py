@@ -158,3 +158,13 @@ def test_regression_refuses_a_bad_uncertainty_target():
     for bad in (0.0, -1.0, math.nan, math.inf):
         with pytest.raises(ValueError, match="uncertainty_target"):
             RegressionCorrector(uncertainty_target=bad)
+
+
+def test_the_rig_files_options_reach_the_regression_corrector():
+    from cbc_master.rig_file import Continuation
+
+    c = Continuation(start=1.5, A1_step=0.03, A1_min=0.01, dV=0.03, dA=0.02, anchor_time=2.0,
+                     corrector="regression", target_harmonics=4, zero_problem="control", uncertainty_target=0.002)
+    corr = make_corrector("regression", c)
+    assert (corr.harmonics, corr.zero_problem, corr.uncertainty_target) == (4, "control", 0.002)
+    assert make_corrector("regression").harmonics == Continuation.model_fields["target_harmonics"].default
