@@ -342,6 +342,11 @@ def _wls(x: np.ndarray, y: np.ndarray, sd: np.ndarray):
     return xm, c, cov
 
 
+def _floored(errors, floor: float) -> np.ndarray:
+    """Standard errors for weights: a missing (nan) or tiny one counts as `floor` (a clean rig's node)."""
+    return np.array([max(e, floor) if math.isfinite(e) else floor for e in errors])
+
+
 def fit_root(nodes: list, phi: Callable, sem: Callable, floor: float = 1e-12) -> RootFit | None:
     """The root of Phi on a weighted line through the nodes (x, result) and the orbit's A1 there.
     Why a fit and not the two nearest values: on a noisy rig each Phi carries the held orbit's noise,
@@ -350,13 +355,13 @@ def fit_root(nodes: list, phi: Callable, sem: Callable, floor: float = 1e-12) ->
     if len(ok) < 2 or len({x for x, _ in ok}) < 2:
         return None
     x = np.array([e[0] for e in ok], dtype=float)
-    sd = np.array([max(sem(r), floor) if math.isfinite(sem(r)) else floor for _, r in ok])
+    sd = _floored([sem(r) for _, r in ok], floor)
     xm, c, cov = _wls(x, np.array([phi(xi, r) for xi, r in ok]), sd)
     if c[1] == 0.0:
         return None
     u = -c[0] / c[1]  # root, relative to xm
     x_err = math.sqrt(max(cov[0, 0] + u * u * cov[1, 1] + 2 * u * cov[0, 1], 0.0)) / abs(c[1])
-    sdA = np.array([max(r.A1_sem, floor) if math.isfinite(r.A1_sem) else floor for _, r in ok])
+    sdA = _floored([r.A1_sem for _, r in ok], floor)
     xa, a, covA = _wls(x, np.array([r.A1 for _, r in ok]), sdA)
     v = xm + u - xa
     A1 = float(a[0] + a[1] * v)
@@ -530,7 +535,8 @@ CORRECTORS = {
 
 def make_corrector(name: str, settings=None) -> Corrector:
     """A corrector by its short name (see CORRECTORS), with its options from the rig file's
-    [continuation] section `settings` where it has any (regression: uncertainty_target)."""
+    [continuation] section `settings` where it has any (regression: target_harmonics, zero_problem,
+    uncertainty_target)."""
     if name not in CORRECTORS:
         raise ValueError(f"corrector {name!r} not one of {sorted(CORRECTORS)}")
     if name == "regression" and settings is not None:

@@ -27,7 +27,7 @@ from .rig import RigConfig, RigError
 from .rig_file import parse_rig
 from .run import run_trace, stderr_progress
 from .service import EvaluationService
-from .study import ensure_fmu, separatrices
+from .study import _interp, _unstable_side, ensure_fmu, separatrices
 
 REPORT_START = "<!-- noise-study: written by cbc-master noise-study -->"
 REPORT_END = "<!-- /noise-study -->"
@@ -74,12 +74,12 @@ def _interpolation_error(line: np.ndarray, i: int) -> float:
     return float(np.max(np.abs(np.polyval(c, seg[:, 0]) - seg[:, 1])))
 
 
-def _through_box(line: np.ndarray, p: float, A: float, hp: float, hA: float) -> bool:
-    """Does the polyline pass through the box |parameter - p| <= hp, |A1 - A| <= hA + its own
-    interpolation error? Exact per segment: A1 is linear along it."""
+def _through_box(line: np.ndarray, errors: list[float], p: float, A: float, hp: float, hA: float) -> bool:
+    """Does the polyline pass through the box |parameter - p| <= hp, |A1 - A| <= hA + twice its own
+    interpolation error (`errors`, per segment)? Exact per segment: A1 is linear along it."""
     for i in range(len(line) - 1):
         (p0, a0), (p1, a1) = line[i], line[i + 1]
-        h = hA + 2.0 * _interpolation_error(line, i)
+        h = hA + 2.0 * errors[i]
         if p0 == p1:
             if abs(p0 - p) <= hp and min(a0, a1) - h <= A <= max(a0, a1) + h:
                 return True
@@ -100,13 +100,14 @@ def branch_errors(points: list[PointRecord], reference: list[PointRecord]) -> li
     errors in parameter and A1 (widened by the clean branch's interpolation error)."""
     pieces = _pieces(reference)
     dense = [_dense(line) for line in pieces]
+    errors = [[_interpolation_error(line, i) for i in range(len(line) - 1)] for line in pieces]
     out = []
     for q in sorted((p for p in points if p.branch == "cbc"), key=lambda p: p.seq):
         sA = q.A1_err if math.isfinite(q.A1_err) else 0.0
         sp = q.parameter_err if math.isfinite(q.parameter_err) else 0.0
         dist = min(float(np.min(np.hypot((D[:, 1] - q.A1) / q.A1, (D[:, 0] - q.parameter) / q.parameter)))
                    for D in dense) if dense else math.inf
-        inside = any(_through_box(line, q.parameter, q.A1, 2 * sp, 2 * sA) for line in pieces)
+        inside = any(_through_box(line, e, q.parameter, q.A1, 2 * sp, 2 * sA) for line, e in zip(pieces, errors))
         at_p = math.inf
         for line in pieces:
             a, b = line[:-1], line[1:]
@@ -144,15 +145,7 @@ def noisy_config(cfg: RigConfig, level: float, disturbance_rms: float | None) ->
 
 def _plant_rms_at(reference: list[PointRecord], parameter: float) -> float:
     """Plant torque RMS of the clean unstable orbit at `parameter` (the CBC branch between Hopf end and fold)."""
-    cbc = sorted((p for p in reference if p.branch == "cbc"), key=lambda p: p.seq)
-    if not cbc:
-        return math.nan
-    unstable = cbc[: int(np.argmin([p.parameter for p in cbc])) + 1]
-    unstable = sorted(unstable, key=lambda p: p.parameter)
-    xs = [p.parameter for p in unstable]
-    if not xs or not xs[0] <= parameter <= xs[-1]:
-        return math.nan
-    return float(np.interp(parameter, xs, [p.plant_rms for p in unstable]))
+    return _interp(_unstable_side(reference), parameter, "plant_rms")
 
 
 def _level_name(level: float) -> str:
@@ -234,12 +227,9 @@ def _separatrix(noisy: RigConfig, fmu, cfg: RigConfig, pts, where: Path, resume,
     """The seed's open-loop experiment on the noisy rig: bisect the initial rate between decay and
     reaching the stable cycle (each run sees its own noise)."""
     st = cfg.study
-    stable = sorted((p for p in pts if p.branch == "stable-openloop"), key=lambda p: p.parameter)
-    cases = []
-    for V in st.separatrix_parameters:
-        xs = [p.parameter for p in stable]
-        if xs and xs[0] <= V <= xs[-1]:
-            cases.append((V, float(np.interp(V, xs, [p.A1 for p in stable]))))
+    stable = [p for p in pts if p.branch == "stable-openloop"]
+    cases = [(V, _interp(stable, V, "A1")) for V in st.separatrix_parameters]  # as reproduce does
+    cases = [(V, A_s) for V, A_s in cases if math.isfinite(A_s)]
     journal = Journal(where / "separatrix-journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"))
     service = EvaluationService(noisy, fmu, journal, workers=workers)
     try:
@@ -254,10 +244,7 @@ def _summary(level: float, noisy: RigConfig, meta: dict, pts: list[PointRecord],
              plant: float, sep: list[dict]) -> dict:
     cbc = [p for p in pts if p.branch == "cbc"]
     covered = [e for e in errs if math.isfinite(e.error_at_parameter)]
-    ordered = sorted(cbc, key=lambda p: p.seq)
-    fold = int(np.argmin([p.parameter for p in ordered])) if ordered else 0
-    unstable_side = ordered[: fold + 1]
-    lowest = min(unstable_side, key=lambda p: p.A1, default=None)
+    lowest = min(_unstable_side(pts), key=lambda p: p.A1, default=None)
     emu = noisy.file.emulator
     labels = {k: sum(p.stability == k for p in cbc) for k in ("unstable", "stable", "undetermined")}
     return {

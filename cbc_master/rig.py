@@ -207,7 +207,6 @@ class Rig:
         self._rec_other = [i for i, t in enumerate(types) if t != "Real"]
         self.vr_torque = [f.vr(n) for n in self.torque_names]
         self.active = False
-        self.applied = 0.0    # the input the plant received in the last step (after the emulated actuator)
         self.steps = 0        # communication steps of length dt this rig made (cost accounting: exact, so
         self.odd_time = 0.0   # an evaluation's cost does not depend on what ran before it); other steps' time
         #: a tunable parameter is set between steps; a fixed one needs a new instance per value
@@ -272,7 +271,7 @@ class Rig:
     def measure(self) -> tuple[float, float]:
         """(angle, rate) as the master sees them: through the emulated rig's sensors, if any (call once
         per communication step: the sensors' filters advance with each call)."""
-        psi, om = self.fmu.get_reals(self.vr_meas)
+        psi, om = self.true_measure()
         if self.emulator is not None:
             return self.emulator.sense(psi, om)
         return psi, om
@@ -289,7 +288,6 @@ class Rig:
             torque = self.emulator.actuate(torque)
             if self._ripple:
                 self.fmu.set_reals([self.vr_parameter], [self.value * self.emulator.parameter_factor()])
-        self.applied = torque
         self.fmu.set_reals(self.vr_in, [torque])
         self.fmu.do_step(dt)
         if dt == self.cfg.dt:

@@ -68,6 +68,8 @@ class RigEmulator:
     def __init__(self, settings: Emulator, dt: float):
         self.s = settings
         self.dt = dt
+        #: pole of the derived rate's low-pass at the sample interval
+        self.rate_pole = ar1_coefficient(settings.rate_filter, settings.sample_steps * dt)
         self.rng = np.random.default_rng(settings.seed)
         self.reset()
 
@@ -114,7 +116,7 @@ class RigEmulator:
                 h = s.sample_steps * self.dt
                 raw = 0.0 if self.last_angle is None else (x - self.last_angle) / h
                 self.last_angle = x
-                a = ar1_coefficient(s.rate_filter, h)
+                a = self.rate_pole
                 self.rate_state = a * self.rate_state + (1.0 - a) * raw
                 v = self.rate_state
             elif s.rate == "measured":
