@@ -72,17 +72,38 @@ def sweep_chains(start: float, step: float, down_to: float, up_to: float,
     return chains
 
 
+def _kick_request(p: float, gate, start: str = "auto") -> EvalRequest:
+    """The rig's kick at `p`, open loop: a cold start (the same run whether it continues a chain or not)."""
+    return EvalRequest(p, 0.0, 0.0, 1.0, control=False, kick=True, start=start, gate=gate)
+
+
+def _no_cycle(name: str, p: float, res: EvalResult, alive: float) -> str | None:
+    """Why a kicked run found no stable cycle, or None when it did."""
+    if res.settled and res.A1 > alive:
+        return None
+    return (f"no stable cycle at {name}={p:.6g} from the kick: A1={res.A1:.3g} (alive above {alive:g}), "
+            f"settled={res.settled}" + (f"; {res.error}" if res.error else ""))
+
+
+def kicked_orbit(service: EvaluationService, p: float) -> tuple[PointRecord | None, str | None]:
+    """The stable orbit at `p` from the rig's kick, on its own (journaled): the trace starts from it
+    while the open-loop sweep, which kicks there too, is still running. (point, None) or (None, why)."""
+    ol = service.cfg.openloop
+    c0 = service.cost.copy()
+    res = service.evaluate([_kick_request(p, ol.gate)])[0]
+    why = _no_cycle(service.cfg.parameter, p, res, ol.alive)
+    return (None, why) if why else (_stable_point(p, res, service.cost - c0), None)
+
+
 def _run_chain(runner, chain: SweepChain, step: float, alive: float, bisect: int, gate) -> tuple:
     """One chain on one instance: (points, lost brackets, why the kick found no cycle or None, messages)."""
     cfg = runner.cfg
     rig = runner.rig
     msgs: list[str] = []
     c0 = runner.cost.copy()
-    kick = EvalRequest(chain.kick_at, 0.0, 0.0, 1.0, control=False, kick=True, start="continue", gate=gate)
-    res = runner.evaluate([kick])[0]
-    if not (res.settled and res.A1 > alive):
-        why = (f"no stable cycle at {cfg.parameter}={chain.kick_at:.6g} from the kick: A1={res.A1:.3g} "
-               f"(alive above {alive:g}), settled={res.settled}" + (f"; {res.error}" if res.error else ""))
+    res = runner.evaluate([_kick_request(chain.kick_at, gate, "continue")])[0]
+    why = _no_cycle(cfg.parameter, chain.kick_at, res, alive)
+    if why:
         return [], [], why, [f"open loop: {why}"]
     points = [_stable_point(chain.kick_at, res, runner.cost - c0)] if chain.record_kick else []
     msgs.append(f"open loop {cfg.parameter}={chain.kick_at:.4g} (kick): A1={res.A1:.5g} peak={res.peak:.5g} "
@@ -110,15 +131,19 @@ def _run_chain(runner, chain: SweepChain, step: float, alive: float, bisect: int
 
 def open_loop_sweep(service: EvaluationService, start: float, step: float, down_to: float, up_to: float,
                     alive: float, bisect: int = 3, progress: Progress = _quiet,
-                    kicks: tuple[float, ...] = ()) -> SweepResult:
+                    kicks: tuple[float, ...] = (), cost: Cost | None = None,
+                    capacity: Callable[[], int] | None = None) -> SweepResult:
     """Stable orbits from a large kick at `start`, then running on while stepping the parameter
     down and up (like turning the belt speed of a rig); where the amplitude falls below `alive`, or
     does not settle (the slow passage past a fold), the cycle has disappeared, and the bracket is
     narrowed by bisection from a snapshot of the last live state (when supported). The chains of
-    :func:`sweep_chains` run at once with workers; the points are the same either way."""
+    :func:`sweep_chains` run at once with workers; the points are the same either way. `cost` and
+    `capacity` go to :meth:`EvaluationService.run_chains` (the sweep's own account; how many chains
+    may run at once)."""
     gate = service.cfg.openloop.gate
     chains = sweep_chains(start, step, down_to, up_to, kicks)
-    done = service.run_chains(_run_chain, [(c, step, alive, bisect, gate) for c in chains])
+    done = service.run_chains(_run_chain, [(c, step, alive, bisect, gate) for c in chains], cost=cost,
+                              capacity=capacity)
     points: list[PointRecord] = []
     lost: list = []
     for chain, (pts, chain_lost, why, msgs) in zip(chains, done):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import threading
 from pathlib import Path
 from typing import Literal
 
@@ -43,6 +44,7 @@ class Journal:
         self.evals: dict[str, dict] = {}
         self.entries: list[dict] = []
         self.problems: list[str] = []  # damaged lines found on loading, by number
+        self._append_lock = threading.Lock()
         self._lock = open(self.path.parent / ".lock", "a+")
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -83,10 +85,13 @@ class Journal:
             self._index(entry)
 
     def append(self, entry: dict) -> None:
-        self._fh.write(json.dumps(entry, allow_nan=True) + "\n")
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self._index(entry)
+        """Append one entry, durably; safe from several threads (the sweep runs beside the trace)."""
+        line = json.dumps(entry, allow_nan=True) + "\n"
+        with self._append_lock:
+            self._fh.write(line)
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._index(entry)
 
     def _index(self, entry: dict) -> None:
         self.entries.append(entry)

@@ -8,18 +8,20 @@ from __future__ import annotations
 import hashlib
 import math
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
-from .continuation import enter_unstable_branch, open_loop_sweep, trace
+from .continuation import enter_unstable_branch, kicked_orbit, open_loop_sweep, trace
 from .correctors import Corrector
 from .journal import Journal
 from .plots import bifurcation_plot
 from .records import PointRecord, write_branch
 from .rig import RigConfig, RigError
-from .service import Cost, EvaluationService
+from .service import Cost, EvaluationService, start_workers
 
 
 class TraceFailed(RuntimeError):
@@ -30,25 +32,72 @@ def stderr_progress(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def run_sweep(service: EvaluationService, journal: Journal, progress: Callable[[str], None]):
-    """Open-loop sweep, taken from the journal (with its cost) when a finished one is there."""
+def run_sweep(service: EvaluationService, journal: Journal, progress: Callable[[str], None],
+              capacity: Callable[[], int] | None = None):
+    """Open-loop sweep, taken from the journal (with its cost) when a finished one is there.
+
+    Returns (points, lost brackets, failure, cost); the cost is the sweep's own account, not yet
+    added to the service's (the sweep may run in a thread beside the trace, whose points measure
+    their costs as differences of the service's account). `capacity`: see ``run_chains``."""
     done = journal.find("sweep")
     if done is not None and isinstance(done.get("points"), list):
         progress("open-loop sweep: taken from the journal")
         cost = done.get("cost", {})
-        service.cost.add_work(Cost(int(cost.get("evaluations", 0)), float(cost.get("sim_time", 0.0)),
-                                   restarts=int(cost.get("restarts", 0))))
-        return ([PointRecord(**p) for p in done["points"]], [tuple(x) for x in done["lost"]],
-                done.get("failure"))
+        return ([PointRecord(**p) for p in done["points"]], [tuple(x) for x in done["lost"]], done.get("failure"),
+                Cost(int(cost.get("evaluations", 0)), float(cost.get("sim_time", 0.0)),
+                     restarts=int(cost.get("restarts", 0))))
     ol = service.cfg.openloop
-    c0 = service.cost.copy()
+    dc = Cost()
     sw = open_loop_sweep(service, ol.start, ol.step, ol.down_to, ol.up_to, ol.alive, ol.bisect, progress=progress,
-                         kicks=tuple(ol.kicks))
-    dc = service.cost - c0
+                         kicks=tuple(ol.kicks), cost=dc, capacity=capacity)
     journal.append({"kind": "sweep", "points": [asdict(p) for p in sw.points], "lost": sw.lost_between,
                     "cost": {"evaluations": dc.evaluations, "sim_time": dc.sim_time, "restarts": dc.restarts},
                     "failure": sw.failure})
-    return sw.points, sw.lost_between, sw.failure
+    return sw.points, sw.lost_between, sw.failure, dc
+
+
+class _SweepBeside:
+    """The open-loop sweep in a thread beside the trace, on a local pool of two or more workers.
+
+    Why: the trace needs only the stable orbit at its start (its own kick), not the sweep; run one
+    after the other, each leaves workers idle (the sweep's chains are few and long, the trace's
+    batches small). While the trace runs, the sweep keeps one worker free for it; after, it takes
+    all. Serial (or on Dask) the sweep simply runs first. The points are the same either way."""
+
+    def __init__(self, service: EvaluationService, journal: Journal, progress: Callable[[str], None]):
+        self._service, self._journal, self._progress = service, journal, progress
+        self._tracing = threading.Event()
+        self._thread: ThreadPoolExecutor | None = None
+        self._future = None
+        self._result = None
+        if service.pool_workers > 1:
+            self._tracing.set()
+            self._thread = ThreadPoolExecutor(1, thread_name_prefix="open-loop-sweep")
+            self._future = self._thread.submit(run_sweep, service, journal, progress, self._capacity)
+        else:
+            self._result = run_sweep(service, journal, progress)
+
+    def _capacity(self) -> int:
+        n = self._service.pool_workers
+        return n - 1 if self._tracing.is_set() else n
+
+    @property
+    def finished(self):
+        """(points, lost, failure, cost) once done; None while it still runs in its thread."""
+        return self._result
+
+    def result(self):
+        """Wait for the sweep: (points, lost, failure, cost)."""
+        self._tracing.clear()
+        if self._result is None:
+            self._result = self._future.result()
+        return self._result
+
+    def close(self) -> None:
+        """Let the sweep's thread end (it must, before its service closes)."""
+        self._tracing.clear()
+        if self._thread is not None:
+            self._thread.shutdown(wait=True)
 
 
 def fmu_fingerprint(fmu: str | Path) -> dict:
@@ -122,6 +171,8 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                             "rig_settings": cfg.file.model_dump(mode="json")})
         else:
             _check_resume(first, expected, out, cfg.file.model_dump(mode="json"))
+        if scheduler is None:
+            start_workers(cfg, fmu, workers)  # their start-up overlaps this process's own FMU instance's
         service = EvaluationService(cfg, fmu, journal, workers=workers, scheduler=scheduler)
     except BaseException:
         journal.close()
@@ -145,36 +196,45 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                 # every setting the branch was made with (the emulated rig's among them), by content
                 "rig_settings": cfg.file.model_dump(mode="json")}
 
+    sweep = None
     try:
-        stable, lost, failure = run_sweep(service, journal, progress)
-        if not stable:
-            raise TraceFailed(f"{failure or 'the open-loop sweep found no stable orbit'}: nothing to continue from "
-                              "(make the [kick] larger, or move [openloop] start)")
-        start = next((p for p in stable if abs(p.parameter - c.start) < 1e-9 * max(1.0, abs(c.start))), None)
-        points = list(stable)
+        sweep = _SweepBeside(service, journal, progress)
+        if sweep.finished is not None and not sweep.finished[0]:  # serial: fail before the trace, as it is known
+            raise TraceFailed(f"{sweep.finished[2] or 'the open-loop sweep found no stable orbit'}: nothing to "
+                              "continue from (make the [kick] larger, or move [openloop] start)")
+        start, why_not = kicked_orbit(service, c.start)
+        new_points: list[PointRecord] = []
         if start is None:
-            reasons["start"] = f"no stable orbit at {cfg.parameter}={c.start} to start from"
+            reasons["start"] = f"no stable orbit at {cfg.parameter}={c.start} to start from: {why_not}"
         else:
             p0 = enter_unstable_branch(service, start, c.walk_step or 2 * c.A1_step, c.dA, c.anchor_time, corrector,
                                        progress=progress)
             if p0 is None:
                 reasons["start"] = "no unstable orbit found below the stable one"
             else:
-                points.append(p0)
+                new_points.append(p0)
                 progress(f"branch start: {cfg.parameter}={p0.parameter:.5g} A1={p0.A1:.5g} ({p0.stability})")
-                A1_max = c.A1_max or 1.1 * max(p.A1 for p in stable)
                 n = max_points or c.max_points
+                A1_max = c.A1_max
+                if A1_max is None:  # the default bound comes from the sweep: wait for it (deterministic)
+                    A1_max = 1.1 * max((p.A1 for p in sweep.result()[0]), default=math.inf)
                 for direction, name in ((-1, "down"), (+1, "up")):
                     ol = cfg.openloop
-                    new, why = trace(service, [p0], direction, c.A1_step, c.A1_min, A1_max, c.dV, c.anchor_time,
-                                     corrector, max_points=n, progress=progress, arclength=c.arclength,
-                                     parameter_window=(ol.down_to, ol.up_to),
+                    new, why = trace(service, [p0], direction, c.A1_step, c.A1_min, A1_max, c.dV,
+                                     c.anchor_time, corrector, max_points=n, progress=progress,
+                                     arclength=c.arclength, parameter_window=(ol.down_to, ol.up_to),
                                      points_after_fold=10**9 if c.points_after_fold is None else c.points_after_fold)
                     for i, p in enumerate(new, start=1):
                         p.seq = direction * i
-                    points += new
+                    new_points += new
                     reasons[name] = why
                     progress(f"trace {name}: {why}")
+        stable, lost, failure, sweep_cost = sweep.result()
+        service.cost.add_work(sweep_cost)
+        if not stable:
+            raise TraceFailed(f"{failure or 'the open-loop sweep found no stable orbit'}: nothing to continue from "
+                              "(make the [kick] larger, or move [openloop] start)")
+        points = list(stable) + new_points
         if "start" in reasons:
             raise TraceFailed(f"the unstable branch could not be entered: {reasons['start']} "
                               f"(the stable branch is in {out / 'branch.json'})")
@@ -193,5 +253,7 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         progress(f"trace failed: {error}; what was finished is in {out / 'branch.json'} and the journal")
         raise
     finally:
+        if sweep is not None:
+            sweep.close()
         service.close()
         journal.close()

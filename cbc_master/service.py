@@ -15,6 +15,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 from .evaluation import EvalRequest, EvalResult, Evaluator, steps_for
 from .journal import Journal
@@ -60,6 +61,32 @@ def _shared_pool(workers: int) -> ProcessPoolExecutor:
         pool = _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
                                                      initializer=_watch_parent, initargs=(os.getpid(),))
     return pool
+
+
+def _warm_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str) -> None:
+    """Make this worker's FMU instance (imports the plant, loads its compiled code): the start-up
+    cost its first evaluation would otherwise pay."""
+    _evaluator(cfg, fmu_path, unzip_dir)
+
+
+_WARMED: set = set()
+
+
+def start_workers(cfg: RigConfig, fmu_path: str | Path, workers: int) -> None:
+    """Start the local pool's workers and their FMU instances now, in the background, so their
+    start-up (a second or so each) overlaps the caller's own preparations instead of delaying the
+    first batch. Once per pool, rig and FMU; nothing without a pool (workers <= 1)."""
+    if workers <= 1:
+        return
+    from .fmu import extract_cached
+
+    unzip_dir = str(extract_cached(fmu_path))
+    pool = _shared_pool(workers)
+    key = (id(pool), str(fmu_path), repr(cfg))
+    if key not in _WARMED:
+        _WARMED.add(key)
+        for _ in range(workers):
+            pool.submit(_warm_worker, cfg, str(fmu_path), unzip_dir)
 
 
 @atexit.register
@@ -145,6 +172,7 @@ class EvaluationService:
         self._local = _evaluator(cfg, self.fmu_path, self.unzip_dir)
         self._pool = None
         self._client = None
+        self._ahead: dict = {}  # request key -> future of a prefetched evaluation (local pool only)
         if scheduler:
             try:
                 from dask.distributed import Client
@@ -180,7 +208,8 @@ class EvaluationService:
             self._finish(requests[i], self._local.evaluate(requests[i]).to_dict(), out, i)
         todo = [] if serial else [i for i in todo if requests[i].start != "continue"]
         if todo and self._pool is not None:
-            futs = {self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i]): i
+            futs = {(self._ahead.pop(requests[i].key(), None)
+                     or self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i])): i
                     for i in todo}
             while futs:
                 done, _ = wait(futs, return_when=FIRST_COMPLETED)
@@ -198,13 +227,46 @@ class EvaluationService:
         self.cost.wall_time += time.perf_counter() - w0
         return out  # type: ignore[return-value]
 
-    def run_chains(self, fn, arglist: list[tuple]) -> list:
+    def prefetch(self, requests: list[EvalRequest]) -> None:
+        """Start these requests on the local pool now; a later :meth:`evaluate` of the same requests
+        waits for them instead of running them again (and journals and counts them then, as usual).
+        Why: work that is known ahead (a study's orbit runs) fills workers a later batch leaves idle.
+        Serial or on Dask nothing happens: evaluate computes them when asked. Results are the same."""
+        if self._pool is None:
+            return
+        for r in requests:
+            k = r.key()
+            if r.start == "continue" or k in self._ahead or (self.journal and k in self.journal.evals):
+                continue
+            self._ahead[k] = self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, r)
+
+    @property
+    def pool_workers(self) -> int:
+        """Worker processes of the local pool (0 without one: serial, or on a Dask cluster)."""
+        return self._pool._max_workers if self._pool is not None else 0
+
+    def run_chains(self, fn, arglist: list[tuple], cost: Cost | None = None,
+                   capacity: Callable[[], int] | None = None) -> list:
         """fn(runner, *args) for each args, on the workers at once when there are any (else here, in
-        order); returns the results in order and adds the chains' costs to this service's."""
+        order); returns the results in order and adds the chains' costs to `cost` (default: this
+        service's). With `capacity` (local pool only) at most capacity() chains run at a time, asked
+        again whenever one ends and every 50 ms: a chain is never queued ahead of evaluations, so
+        another thread's evaluations (the trace beside the sweep) keep the workers it leaves them."""
+        cost = self.cost if cost is None else cost
         w0 = time.perf_counter()
         if self._pool is not None:
-            futs = [self._pool.submit(_chain_in_worker, self.cfg, self.fmu_path, self.unzip_dir, fn, a) for a in arglist]
-            done = [f.result() for f in futs]
+            done: list = [None] * len(arglist)
+            pending = list(enumerate(arglist))
+            running: dict = {}
+            while pending or running:
+                limit = max(1, capacity()) if capacity else len(arglist)
+                while pending and len(running) < limit:
+                    i, a = pending.pop(0)
+                    running[self._pool.submit(_chain_in_worker, self.cfg, self.fmu_path, self.unzip_dir, fn, a)] = i
+                finished, _ = wait(running, timeout=0.05 if capacity and pending else None,
+                                   return_when=FIRST_COMPLETED)
+                for f in finished:
+                    done[running.pop(f)] = f.result()
         elif self._client is not None:
             futs = [self._client.submit(_chain_in_worker, self.cfg, self.fmu_path, self.unzip_dir, fn, a, pure=False)
                     for a in arglist]
@@ -215,8 +277,8 @@ class EvaluationService:
                 runner = LocalRunner(self._local, self.cfg)
                 done.append((fn(runner, *a), runner.cost))
         for _, c in done:
-            self.cost.add_work(c)
-        self.cost.wall_time += time.perf_counter() - w0
+            cost.add_work(c)
+        cost.wall_time += time.perf_counter() - w0
         return [r for r, _ in done]
 
     def _count(self, req: EvalRequest, r: EvalResult) -> EvalResult:
@@ -239,6 +301,9 @@ class EvaluationService:
             self.on_result(req, r)
 
     def close(self) -> None:
+        for f in self._ahead.values():  # prefetched and never asked for
+            f.cancel()
+        self._ahead.clear()
         self._pool = None  # the pool is shared by the services of this process (see _shared_pool)
         if self._client is not None:
             self._client.close()

@@ -26,7 +26,7 @@ from .records import PointRecord, read_branch, write_branch
 from .rig import RigConfig, RigError
 from .rig_file import expand_placeholders
 from .run import run_trace, stderr_progress
-from .service import EvaluationService
+from .service import EvaluationService, start_workers
 
 
 def _resolve(cfg: RigConfig, arg: str) -> str:
@@ -65,10 +65,28 @@ def ensure_fmu(cfg: RigConfig, progress: Callable[[str], None]) -> Path:
     return fmu
 
 
-def linear_boundary(cfg: RigConfig) -> dict:
-    cmd = [_resolve(cfg, a) for a in cfg.study.critical_command]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    return json.loads(out)
+class LinearBoundary:
+    """The rig's critical-parameter command, started at once and read when needed: it runs in its
+    own process beside the trace (only the report and figures use it)."""
+
+    def __init__(self, cfg: RigConfig):
+        self.cmd = [_resolve(cfg, a) for a in cfg.study.critical_command]
+        self._proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self._value: dict | None = None
+
+    def result(self) -> dict:
+        """The command's JSON; a failing command raises CalledProcessError (as subprocess.run(check=True))."""
+        if self._value is None:
+            out, err = self._proc.communicate()
+            if self._proc.returncode:
+                raise subprocess.CalledProcessError(self._proc.returncode, self.cmd, out, err)
+            self._value = json.loads(out)
+        return self._value
+
+    def close(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.communicate()
 
 
 def separatrices(service: EvaluationService, cases: list[tuple[float, float]], start_name: str, lo: float,
@@ -154,13 +172,18 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     st = cfg.study
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    fmu = ensure_fmu(cfg, progress)
-    lin = linear_boundary(cfg)
-    progress(f"linear boundary: {cfg.parameter}_cr = {lin['V_cr']:.6g}, omega = {lin['omega']:.5g} rad/s")
-    work = out / "run"
     if resume and overwrite:
         raise RigError(["--resume and --overwrite exclude each other"])
-    meta = run_trace(cfg, fmu, work, resume=resume, overwrite=overwrite, workers=workers, progress=progress)
+    fmu = ensure_fmu(cfg, progress)
+    start_workers(cfg, fmu, workers)
+    boundary = LinearBoundary(cfg)
+    try:
+        work = out / "run"
+        meta = run_trace(cfg, fmu, work, resume=resume, overwrite=overwrite, workers=workers, progress=progress)
+        lin = boundary.result()
+    finally:
+        boundary.close()
+    progress(f"linear boundary: {cfg.parameter}_cr = {lin['V_cr']:.6g}, omega = {lin['omega']:.5g} rad/s")
     _, points = read_branch(work / "branch.json")
 
     # ---- separatrix cross-check and orbits, on the local rig --------------------------------------
@@ -170,15 +193,6 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     unstable = _unstable_side(points)
     cases = [(V, _interp(stable, V, "A1")) for V in st.separatrix_parameters]
     cases = [(V, A_s) for V, A_s in cases if math.isfinite(A_s)]
-    lo, hi = st.separatrix_range
-    sep = separatrices(service, cases, st.separatrix_start, lo, hi, st.separatrix_time, st.separatrix_bisections,
-                       unstable={V: _interp(unstable, V, "A1") for V, _ in cases})
-    for r in sep:
-        V = r["parameter"]
-        r["cbc_A1"] = _interp(unstable, V, "A1")
-        r["cbc_rate_amplitude"] = _interp(unstable, V, "A1") * _interp(unstable, V, "omega")
-        progress(f"separatrix at {cfg.parameter}={V}: initial {st.separatrix_start} in "
-                 f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
     orbits = []
     K = make_corrector(cfg.continuation.corrector, cfg.continuation).harmonics  # hold as the trace did
     wanted = []
@@ -194,7 +208,17 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
             req = EvalRequest(near.parameter, near.A1_target, near.A0, near.omega, keep_series=True, harmonics=K)
             caption = f"unstable, CBC, {cfg.parameter}={near.parameter:.4g}"
         wanted.append((label, caption, req))
-    for (label, caption, _), r in zip(wanted, service.evaluate([w[2] for w in wanted])):  # one batch
+    service.prefetch([w[2] for w in wanted])  # beside the separatrix's first round
+    lo, hi = st.separatrix_range
+    sep = separatrices(service, cases, st.separatrix_start, lo, hi, st.separatrix_time, st.separatrix_bisections,
+                       unstable={V: _interp(unstable, V, "A1") for V, _ in cases})
+    for r in sep:
+        V = r["parameter"]
+        r["cbc_A1"] = _interp(unstable, V, "A1")
+        r["cbc_rate_amplitude"] = _interp(unstable, V, "A1") * _interp(unstable, V, "omega")
+        progress(f"separatrix at {cfg.parameter}={V}: initial {st.separatrix_start} in "
+                 f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
+    for (label, caption, _), r in zip(wanted, service.evaluate([w[2] for w in wanted])):
         if r.series:
             orbits.append((label, r.series, caption, r))
     service.close()

@@ -1,0 +1,125 @@
+"""How the master shares the workers: the sweep beside the trace, chains held to a capacity,
+prefetched evaluations. Each must leave the results exactly as a serial run gives them."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from test_cbc_master import branch_numbers, small_rig
+
+from cbc_master.evaluation import EvalRequest
+from cbc_master.journal import Journal
+from cbc_master.rig import RigConfig
+from cbc_master.run import run_trace
+from cbc_master.service import EvaluationService
+
+
+def beside_rig(tmp_path: Path, fmu: Path) -> Path:
+    """The small example rig with the ascent bounded in the rig file (then the trace need not wait
+    for the sweep's largest amplitude and runs beside it) and a sweep of four chains."""
+    p = small_rig(tmp_path, fmu)
+    text = p.read_text().replace("[continuation]", "[continuation]\nA1_max = 3.0")
+    text = text.replace("up_to = -0.45", "up_to = -0.3\nkicks = [-0.4]")
+    p.write_text(text)
+    return p
+
+
+def totals(out: Path) -> tuple:
+    m = json.loads((out / "branch.json").read_text())["meta"]
+    return m["status"], m["evaluations"], round(m["sim_time"], 9), m["fold_bracket_open_loop"]
+
+
+def kinds(out: Path) -> list[str]:
+    return [json.loads(line)["kind"] for line in (out / "journal.jsonl").read_text().splitlines()]
+
+
+def test_the_sweep_beside_the_trace_gives_the_serial_branch_and_costs(hopf_fmu, tmp_path):
+    rig = RigConfig.from_toml(beside_rig(tmp_path, hopf_fmu))
+    run_trace(rig, hopf_fmu, tmp_path / "serial", progress=lambda m: None)
+    run_trace(rig, hopf_fmu, tmp_path / "beside", workers=2, progress=lambda m: None)
+    assert branch_numbers(tmp_path / "serial") == branch_numbers(tmp_path / "beside")
+    assert totals(tmp_path / "serial") == totals(tmp_path / "beside")
+    assert sum(p[0] == "cbc" for p in branch_numbers(tmp_path / "serial")) >= 3
+    # serial: the sweep is journaled before the trace's first evaluation; beside it: after some of them
+    serial, beside = kinds(tmp_path / "serial"), kinds(tmp_path / "beside")
+    assert serial.index("sweep") < serial.index("eval")
+    assert beside.index("eval") < beside.index("sweep")
+
+
+def test_without_a_bound_in_the_rig_file_the_trace_waits_for_the_sweep(hopf_fmu, tmp_path):
+    """The default ascent bound (1.1 x the largest stable A1) comes from the sweep: the trace may not
+    start its continuation before the sweep is done (else its stopping point would depend on timing)."""
+    rig = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    assert rig.continuation.A1_max is None
+    run_trace(rig, hopf_fmu, tmp_path / "w", workers=2, progress=lambda m: None)
+    entries = [json.loads(line) for line in (tmp_path / "w" / "journal.jsonl").read_text().splitlines()]
+    at_sweep = [e["kind"] for e in entries].index("sweep")
+    # before the sweep's entry at most the branch start's own evaluations (no held orbit of a trace step
+    # away from the start parameter)
+    start = rig.continuation.start
+    assert all(e["request"]["parameter"] == start for e in entries[:at_sweep] if e["kind"] == "eval")
+
+
+def _timed_chain(runner, seconds: float) -> tuple[float, float]:
+    t0 = time.time()
+    time.sleep(seconds)
+    return t0, time.time()
+
+
+def _overlaps(spans: list[tuple[float, float]]) -> int:
+    """The largest number of spans running at one moment."""
+    events = sorted([(a, 1) for a, _ in spans] + [(b, -1) for _, b in spans])
+    now = most = 0
+    for _, d in events:
+        now += d
+        most = max(most, now)
+    return most
+
+
+def test_chains_held_to_a_capacity_never_run_more_at_once(hopf_fmu, tmp_path):
+    cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    service = EvaluationService(cfg, hopf_fmu, workers=2)
+    try:
+        service.run_chains(_timed_chain, [(0.01,)] * 2)  # the workers up
+        held = service.run_chains(_timed_chain, [(0.4,)] * 4, capacity=lambda: 1)
+        free = service.run_chains(_timed_chain, [(0.4,)] * 4)
+    finally:
+        service.close()
+    assert _overlaps(held) == 1
+    assert _overlaps(free) == 2
+    assert all(b - a >= 0.4 for a, b in held + free)
+
+
+def numbers(r) -> str:
+    """An evaluation's results without its wall time (NaN compares equal as text)."""
+    return json.dumps({k: v for k, v in r.to_dict().items() if k != "wall_time"}, sort_keys=True)
+
+
+def test_a_prefetched_evaluation_is_the_one_evaluate_returns_counted_once(hopf_fmu, tmp_path):
+    cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    reqs = [EvalRequest(mu, 0.0, 0.0, 1.0, control=False, kick=True, gate=cfg.openloop.gate) for mu in (-0.5, -0.55)]
+    serial = EvaluationService(cfg, hopf_fmu, Journal(tmp_path / "s" / "journal.jsonl"))
+    expected = serial.evaluate(reqs)
+    serial.close()
+    journal = Journal(tmp_path / "p" / "journal.jsonl")
+    service = EvaluationService(cfg, hopf_fmu, journal, workers=2)
+    try:
+        service.prefetch(reqs[:1])
+        got = service.evaluate(reqs)
+        assert not service._ahead  # the prefetched run was collected, not run again
+    finally:
+        service.close()
+        journal.close()
+    assert [numbers(r) for r in got] == [numbers(r) for r in expected]
+    assert service.cost.evaluations == 2 and service.cost.sim_time == serial.cost.sim_time
+    lines = (tmp_path / "p" / "journal.jsonl").read_text().splitlines()
+    assert sorted(json.loads(x)["key"] for x in lines) == sorted(r.key() for r in reqs)
+
+
+def test_prefetch_without_a_pool_does_nothing(hopf_fmu, tmp_path):
+    cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    service = EvaluationService(cfg, hopf_fmu)
+    service.prefetch([EvalRequest(-0.5, 0.0, 0.0, 1.0, control=False, kick=True)])
+    assert service.cost.evaluations == 0 and service.pool_workers == 0
+    service.close()
