@@ -6,6 +6,7 @@
     python benchmarks/mutation.py --report-only        # print the ratio of the last run
     python benchmarks/mutation.py --include-reporting  # also mutate plots.py and study.py (see below)
     python benchmarks/mutation.py --without-survivor-tests   # the selection before tests/test_mutation_survivors.py
+    python benchmarks/mutation.py --sample 500 --seed 1      # a uniform random sample of the mutants (see below)
 
 What it does, in a clone of the committed state (never in the working tree):
 
@@ -40,15 +41,25 @@ Tests that start ``python -m cbc_master.cli`` in a subprocess do run the mutant 
 through MUTANT_UNDER_TEST, and PYTHONPATH points at mutants/), but mutmut maps mutants to tests by
 in-process calls only, so such tests are never picked for a mutant that only the subprocess reaches.
 
+Sampling (--sample N): a complete run is hours (the FMU-path mutants cost seconds of simulation each,
+a survivor the whole set of tests that reach it). --sample N generates every mutant, draws N of them
+uniformly at random (seeded, --seed) and tests only those; the kill ratio of the sample estimates the
+whole one, printed with its 95 % Wilson interval. mutmut orders the mutants it runs by expected cost,
+so only a sample run to the end is a uniform sample: the script says so when some were not checked.
+
 Excluded from mutation unless --include-reporting: ``cbc_master/plots.py`` (matplotlib figures, no
-test asserts on a figure) and ``cbc_master/study.py`` (the whole-paper study, reached only by
-tests/test_reproduce.py, minutes per run). Mutating them adds ~1800 mutants the fast subset cannot kill.
+test asserts on a figure) and ``cbc_master/study.py`` and ``cbc_master/noise_study.py`` (the whole-paper
+study and the noisy-rig study, reached only by tests/test_reproduce.py and an end-to-end noise-study
+test, minutes per run). Mutating them adds ~1800 mutants the fast subset cannot kill.
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import json
+import math
 import os
+import random
 import re
 import shutil
 import subprocess
@@ -57,13 +68,19 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-REPORTING = ["cbc_master/plots.py", "cbc_master/study.py"]
+REPORTING = ["cbc_master/plots.py", "cbc_master/study.py", "cbc_master/noise_study.py"]
 
 SLOW = [  # deselected from the files below (seconds each, under mutmut's trampolines tens of seconds)
     "tests/test_cbc_master.py::test_killed_run_resumes_to_the_same_branch",
     "tests/test_cbc_master.py::test_parallel_and_serial_runs_give_identical_branches",
     "tests/test_cbc_master.py::test_dask_cluster_gives_the_same_results_as_serial",
     "tests/test_cbc_master.py::test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed",
+    "tests/test_run_safety.py::test_kill_at_random_moments_then_resume_equals_the_uninterrupted_run",
+    # timing-dependent under mutmut's stats run (the first run may end before the second starts)
+    "tests/test_run_safety.py::test_two_runs_into_one_folder_the_second_refuses_at_once",
+    "tests/test_run_safety.py::test_workers_die_with_their_parent",
+    "tests/test_noisy_rig.py::test_noisy_branch_is_deterministic_and_agrees_with_the_reference_within_its_uncertainty",
+    "tests/test_noisy_rig.py::test_noisy_run_killed_and_resumed_equals_the_uninterrupted_one",
 ]
 # fail in any clone, mutant or not: shimmy_fmu and tyre_caster (the packages of fmu_src/) resolve
 # through the editable install to the working tree's fmu_src/, not the clone's, which these assert
@@ -78,7 +95,14 @@ TESTS = [
     "tests/test_rig_file.py",
     "tests/test_properties.py",
     "tests/test_cbc_master.py",
-    "tests/test_run_safety.py::test_journal_lock_is_released_on_close",
+    "tests/test_run_safety.py",
+    "tests/test_rig_emulator.py",
+    "tests/test_noisy_rig.py",
+    # the known-answer plant's sweep (reaches the fold bisection) and orbits; its whole traces are minutes
+    "tests/test_cbc_known_answer.py::test_sweep_brackets_the_fold",
+    "tests/test_cbc_known_answer.py::test_unstable_orbits_match_shooting",
+    # a whole trace through a fold (reaches the fold tip), C plant, tunable parameter: ~13 s
+    "tests/test_cbc_c_oscillator.py::test_unstable_branch_and_fold_match_shooting[tunable]",
 ]
 SURVIVOR_TESTS = "tests/test_mutation_survivors.py"  # tests written against the survivors of the first run
 MUTANT_TESTS = "tests/test_mutants_*.py"  # per-module tests written against later survivors (all of them, sorted)
@@ -180,6 +204,33 @@ def line(name: str, c: collections.Counter) -> str:
     return f"{name:32s} {killed - c['timeout']:7d} {c['timeout']:7d} {survived:8d} {none:8d} {other:6d} {ratio:>7s}"
 
 
+def all_mutant_names(clone: Path) -> list[str]:
+    """Every generated mutant's name, read from mutmut's per-file metadata in ``mutants/``."""
+    names = []
+    for meta in sorted((clone / "mutants").rglob("*.py.meta")):
+        names += json.loads(meta.read_text())["exit_code_by_key"]
+    return sorted(names)
+
+
+def generate_only(clone: Path) -> None:
+    """Generate the mutants and collect mutmut's test statistics without testing any mutant.
+
+    mutmut 3.10 has no such command: a run filtered to a name that matches nothing does exactly that
+    and then stops at its "nothing matches" assertion, which is expected here."""
+    subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", "1", "__no_such_mutant__"],
+                   cwd=clone, env=env_for(clone), capture_output=True, text=True)
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion k/n (good also near 0 and 1, unlike the normal one)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (centre - half, centre + half)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("mutants", nargs="*",
@@ -196,17 +247,44 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"copy {SURVIVOR_TESTS} and {MUTANT_TESTS} from this working tree into the clone"
                          " (default: --source); the rest of the clone stays at the commit")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--sample", type=int, metavar="N",
+                    help="test a uniform random sample of N mutants (see the docstring); with --report-only,"
+                         " report the sample drawn by the last --sample run")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the --sample draw")
     args = ap.parse_args(argv)
     clone = args.clone.resolve()
+    sample_file = clone / "mutation-sample.json"
+    if args.sample is not None and args.sample < 1:
+        ap.error(f"--sample must be a positive number of mutants, got {args.sample}")
 
     if not args.report_only:
         setup_clone(clone, args.source, args.keep, args.include_reporting, not args.without_survivor_tests,
                     args.commit, args.tests_from)
         t0 = time.perf_counter()
+        names = list(args.mutants)
+        if args.sample:
+            generate_only(clone)
+            population = all_mutant_names(clone)
+            names = sorted(random.Random(args.seed).sample(population, min(args.sample, len(population))))
+            sample_file.write_text(json.dumps({"seed": args.seed, "population": len(population),
+                                               "sample": names}, indent=1))
+            print(f"sample: {len(names)} of {len(population)} mutants, seed {args.seed} ({sample_file})")
         subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children),
-                        *args.mutants], cwd=clone, env=env_for(clone))
+                        *names], cwd=clone, env=env_for(clone))
         print(f"\nmutmut run: {time.perf_counter() - t0:.0f} s wall")
     res = results(clone)
+    if args.sample:
+        drawn = json.loads(sample_file.read_text())
+        res = {n: res.get(n, "not checked") for n in drawn["sample"]}
+        checked = [s for s in res.values() if s in KILLED | {"survived", "no tests"}]
+        k = sum(s in KILLED for s in checked)
+        lo, hi = wilson(k, len(checked))
+        print(f"\nsample of {len(res)} of {drawn['population']} mutants (seed {drawn['seed']}): "
+              f"{k} of {len(checked)} checked killed = {100 * k / max(len(checked), 1):.1f} %, "
+              f"95 % interval {100 * lo:.1f}-{100 * hi:.1f} %")
+        if len(checked) < len(res):
+            print(f"  {len(res) - len(checked)} of the sample not checked: NOT a uniform sample yet "
+                  "(mutmut runs the cheap mutants first)")
     print("\nkill ratio = killed / (killed + survived + no tests); timeouts count as killed\n")
     report(res)
     if args.include_reporting:

@@ -196,14 +196,17 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                 # every setting the branch was made with (the emulated rig's among them), by content
                 "rig_settings": cfg.file.model_dump(mode="json")}
 
+    def no_stable_orbit(failure: str | None) -> TraceFailed:
+        return TraceFailed(f"{failure or 'the open-loop sweep found no stable orbit'}: nothing to continue from "
+                           "(make the [kick] larger, or move [openloop] start)")
+
     sweep = None
+    new_points: list[PointRecord] = []
     try:
         sweep = _SweepBeside(service, journal, progress)
         if sweep.finished is not None and not sweep.finished[0]:  # serial: fail before the trace, as it is known
-            raise TraceFailed(f"{sweep.finished[2] or 'the open-loop sweep found no stable orbit'}: nothing to "
-                              "continue from (make the [kick] larger, or move [openloop] start)")
+            raise no_stable_orbit(sweep.finished[2])
         start, why_not = kicked_orbit(service, c.start)
-        new_points: list[PointRecord] = []
         if start is None:
             reasons["start"] = f"no stable orbit at {cfg.parameter}={c.start} to start from: {why_not}"
         else:
@@ -232,8 +235,7 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         stable, lost, failure, sweep_cost = sweep.result()
         service.cost.add_work(sweep_cost)
         if not stable:
-            raise TraceFailed(f"{failure or 'the open-loop sweep found no stable orbit'}: nothing to continue from "
-                              "(make the [kick] larger, or move [openloop] start)")
+            raise no_stable_orbit(failure)
         points = list(stable) + new_points
         if "start" in reasons:
             raise TraceFailed(f"the unstable branch could not be entered: {reasons['start']} "
@@ -249,6 +251,11 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         return done
     except Exception as e:
         error = f"{type(e).__name__}: {e}"
+        if not points:  # failed before the branch was put together: keep what was finished of both parts
+            try:
+                points = (list(sweep.result()[0]) if sweep is not None else []) + new_points
+            except Exception:  # the sweep itself failed
+                points = new_points
         write_branch(points, out, "branch", meta("failed", error))
         progress(f"trace failed: {error}; what was finished is in {out / 'branch.json'} and the journal")
         raise

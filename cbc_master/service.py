@@ -184,6 +184,7 @@ class EvaluationService:
                 raise RuntimeError("parallel evaluation needs an FMU with state snapshots (canGetAndSetFMUstate); "
                                    "without them evaluations run on from each other and depend on their order")
             self._pool = _shared_pool(workers)
+            self._workers = workers
 
     @property
     def rig(self) -> Rig:
@@ -243,7 +244,7 @@ class EvaluationService:
     @property
     def pool_workers(self) -> int:
         """Worker processes of the local pool (0 without one: serial, or on a Dask cluster)."""
-        return self._pool._max_workers if self._pool is not None else 0
+        return self._workers if self._pool is not None else 0
 
     def run_chains(self, fn, arglist: list[tuple], cost: Cost | None = None,
                    capacity: Callable[[], int] | None = None) -> list:

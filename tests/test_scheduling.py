@@ -123,3 +123,27 @@ def test_prefetch_without_a_pool_does_nothing(hopf_fmu, tmp_path):
     service.prefetch([EvalRequest(-0.5, 0.0, 0.0, 1.0, control=False, kick=True)])
     assert service.cost.evaluations == 0 and service.pool_workers == 0
     service.close()
+
+
+def test_a_trace_that_fails_beside_the_sweep_keeps_the_sweep_and_the_finished_points(hopf_fmu, tmp_path,
+                                                                                     monkeypatch):
+    import pytest
+
+    from cbc_master import run
+
+    real_trace = run.trace
+
+    def failing_up(service, start, direction, *args, **kw):
+        if direction > 0:
+            raise RuntimeError("injected failure of the upward trace")
+        return real_trace(service, start, direction, *args, **kw)
+
+    monkeypatch.setattr(run, "trace", failing_up)
+    rig = RigConfig.from_toml(beside_rig(tmp_path, hopf_fmu))
+    with pytest.raises(RuntimeError, match="injected"):
+        run_trace(rig, hopf_fmu, tmp_path / "f", workers=2, progress=lambda m: None)
+    doc = json.loads((tmp_path / "f" / "branch.json").read_text())
+    assert doc["meta"]["status"] == "failed" and "injected" in doc["meta"]["error"]
+    branches = [p["branch"] for p in doc["points"]]
+    assert branches.count("stable-openloop") >= 5  # the whole sweep, finished in its thread
+    assert branches.count("cbc") >= 2  # the branch start and the downward trace

@@ -1,0 +1,201 @@
+"""Tests written against the survivors and untested mutants of the sampled mutation run (issue 14):
+the held-orbit response of the stiff-orbit certificate, the rig's record and plant-torque outputs,
+and the worker's evaluation entry point.
+
+The response is checked on synthetic held orbits whose response dA_held/dA_target is known
+exactly (the formula of its docstring, worked by hand here); the rig's outputs against the FMU's
+own values read by name, an independent path to the same variables.
+"""
+import json
+import math
+import re
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+
+from cbc_master.continuation import _response
+from cbc_master.correctors import Problem, Solution
+from cbc_master.evaluation import EvalRequest, Evaluator
+from cbc_master.fmu import extract_cached
+from cbc_master.rig import Rig, RigConfig
+from cbc_master.service import _evaluate_in_worker
+
+ROOT = Path(__file__).resolve().parents[1]
+TYRE_RIG = ROOT / "fmu_src" / "tyre_caster.rig.toml"
+HOPF_RIG = ROOT / "docs" / "examples" / "hopf_oscillator" / "hopf_oscillator.rig.toml"
+
+
+# ---- the held-orbit response (continuation._response) ------------------------------------------
+def fake_service(noise: float):
+    return SimpleNamespace(cfg=SimpleNamespace(continuation=SimpleNamespace(certificate_noise=noise)))
+
+
+def held(A1: float, spread: float = 0.0):
+    return SimpleNamespace(A1=A1, spread=spread)
+
+
+def response_case(r_true: float, noise: float, unknown: str = "amplitude", slope: float = 0.0):
+    """Two held orbits either side of a root at (p0, A1t) = (1.2, 1.0), each held amplitude
+    following its target by r_true about the branch of slope `slope`; returns _response's verdict,
+    note and the error the docstring's formula gives (noise: the rig's scatter, a fraction of A1)."""
+    p0, A1t, h = 1.2, 1.0, 0.01
+    orbit = held(A1t)
+    if unknown == "amplitude":  # held at p0, targets A1t -+ h
+        prob = Problem("amplitude", p0, A1t, 0.05, 0.0, 5.0, None, (0.0, 2.0))
+        xa, xb = A1t - h, A1t + h
+        taus, ps = (-h, h), (p0, p0)
+    else:  # held at the target A1t, parameters p0 -+ h: the branch there is at A1t + slope (p - p0)
+        prob = Problem("parameter", p0, A1t, 0.05, 0.0, 5.0, None, (0.0, 2.0))
+        xa, xb = p0 - h, p0 + h
+        taus, ps = (slope * h, -slope * h), (p0 - h, p0 + h)
+    ra, rb = (held(A1t + slope * (p - p0) + r_true * tau) for p, tau in zip(ps, taus))
+    sol = Solution(value=p0 if unknown == "parameter" else A1t, corrector="bracket",
+                   bracket=((xa, ra), (xb, rb), 0.5))
+    verdict, note = _response(fake_service(noise), prob, sol, orbit, A1t, slope)
+    err = math.hypot(noise * abs(ra.A1), noise * abs(rb.A1)) / abs(taus[1] - taus[0])
+    return verdict, note, err
+
+
+def note_value(note: str) -> tuple[float, float]:
+    m = re.search(r"dA1/dtarget = ([-+0-9.e]+) \+- ([-+0-9.e]+)", note)
+    assert m, note
+    return float(m.group(1)), float(m.group(2))
+
+
+@pytest.mark.parametrize("r_true, verdict", [(0.3, "stable"), (1.8, "unstable"), (1.0, "undetermined")])
+def test_the_held_orbit_response_decides_by_whether_it_is_below_or_above_one(r_true, verdict):
+    got, note, err = response_case(r_true, noise=1e-5)
+    assert got == verdict
+    r, e = note_value(note)
+    assert r == pytest.approx(r_true, rel=2e-3) and e == pytest.approx(err, rel=0.05)
+    assert "< 1 attracts, > 1 repels" in note
+
+
+def test_the_response_is_decided_only_three_standard_errors_from_one():
+    _, _, err = response_case(0.8, noise=1e-3)
+    # 1 - r = 3.5 err: decided; 1 - r = 2.5 err: not (err barely changes with r)
+    assert response_case(1 - 3.5 * err, noise=1e-3)[0] == "stable"
+    assert response_case(1 - 2.5 * err, noise=1e-3)[0] == "undetermined"
+    assert response_case(1 + 3.5 * err, noise=1e-3)[0] == "unstable"
+    assert response_case(1 + 2.5 * err, noise=1e-3)[0] == "undetermined"
+
+
+def test_the_response_is_measured_about_the_branch_through_the_new_point():
+    """Held at one target on either side in the parameter, on a sloped branch: the offsets are taken
+    from the branch at each hold's own parameter (a slope ignored would read the branch as response)."""
+    for r_true, verdict in ((0.4, "stable"), (1.6, "unstable")):
+        got, note, _ = response_case(r_true, noise=1e-6, unknown="parameter", slope=-3.0)
+        assert got == verdict
+        assert note_value(note)[0] == pytest.approx(r_true, rel=2e-3)
+
+
+def test_the_held_amplitudes_own_scatter_widens_the_error():
+    prob = Problem("amplitude", 1.2, 1.0, 0.05, 0.0, 5.0, None, (0.0, 2.0))
+    sol = Solution(1.0, "bracket", bracket=((0.99, held(0.997, spread=0.01)), (1.01, held(1.003, spread=0.01)), 0.5))
+    verdict, note = _response(fake_service(1e-6), prob, sol, held(1.0), 1.0, 0.0)
+    assert verdict == "undetermined"
+    assert note_value(note)[1] == pytest.approx(math.hypot(0.01, 0.01) / 0.02, rel=0.02)
+
+
+def test_holds_at_one_target_give_no_response():
+    prob = Problem("amplitude", 1.2, 1.0, 0.05, 0.0, 5.0, None, (0.0, 2.0))
+    sol = Solution(1.0, "bracket", bracket=((1.0, held(1.0)), (1.0, held(1.1)), 0.5))
+    assert _response(fake_service(1e-4), prob, sol, held(1.0), 1.0, 0.0) == ("undetermined", "")
+
+
+# ---- the rig's record and plant-torque outputs (tyre: a Boolean and real outputs) ----------------
+@pytest.fixture(scope="module")
+def tyre_rig(tyre_fmu):
+    cfg = RigConfig.from_toml(TYRE_RIG)
+    rig = Rig(cfg, str(tyre_fmu), str(extract_cached(tyre_fmu)))
+    rig.cold_start(1.3, {"Omega0": 8.0})
+    for _ in range(400):  # 2 s: the wheel swings, the contact slides
+        rig.step(0.0)
+    yield rig
+    rig.close()
+
+
+def test_record_outputs_are_the_fmus_values_in_the_rig_files_order(tyre_rig):
+    names = tyre_rig.record_names
+    assert names == ["full_sliding", "x_L", "x_R", "x_R2", "F_tyre", "M_tyre"]
+    got = tyre_rig.record()
+    expected = [float(tyre_rig.fmu.get(n)) for n in names]
+    assert got == pytest.approx(expected, rel=0, abs=0, nan_ok=True)
+    assert all(isinstance(v, float) for v in got)
+    assert got[0] in (0.0, 1.0)  # a Boolean as 0/1
+    reals = [v for v in got[1:] if math.isfinite(v)]  # x_R2 is NaN without a second sliding region
+    assert len(reals) >= 4 and len(set(reals)) == len(reals)  # distinct: none copied into another's place
+
+
+def test_plant_torque_is_the_rig_files_weighted_sum(tyre_rig):
+    fmu = tyre_rig.fmu
+    expected = 1.0 * float(fmu.get("M_tyre")) - 0.075 * float(fmu.get("F_tyre"))
+    assert tyre_rig.plant_torque() == pytest.approx(expected, rel=1e-12)
+    assert abs(expected) > 1e-3  # a case where the weights matter
+
+
+def test_plant_torque_without_signals_is_nan(hopf_fmu):
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    rig = Rig(cfg, str(hopf_fmu), str(extract_cached(hopf_fmu)))
+    assert math.isnan(rig.plant_torque())
+    assert rig.record() == []
+    rig.close()
+
+
+# ---- the worker's entry point ------------------------------------------------------------------
+def test_a_workers_evaluation_is_the_local_one(hopf_fmu):
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    req = EvalRequest(-0.5, 0.0, 0.0, 1.0, control=False, kick=True, gate=cfg.openloop.gate)
+    unzip = str(extract_cached(hopf_fmu))
+    got = _evaluate_in_worker(cfg, str(hopf_fmu), unzip, req)
+    local = Evaluator(Rig(cfg, str(hopf_fmu), unzip)).evaluate(req).to_dict()
+    strip = lambda d: json.dumps({k: v for k, v in d.items() if k != "wall_time"}, sort_keys=True)  # noqa: E731
+    assert isinstance(got, dict) and strip(got) == strip(local)
+    assert got["settled"] and got["A1"] > 0.1
+
+
+# ---- other survivors of the sample -------------------------------------------------------------
+def test_a_failing_state_serialisation_is_a_named_fmu_error(hopf_fmu, monkeypatch):
+    from fmpy.fmi1 import FMICallException
+
+    from cbc_master.fmu import FMUStepError, PlantFMU
+
+    with PlantFMU(hopf_fmu) as p:
+        p.instantiate()
+        state = p.get_state()
+
+        def refuse(*args):
+            raise FMICallException("fmi2SerializeFMUstate", 3)
+
+        monkeypatch.setattr(p._slave, "serializeFMUstate", refuse)
+        with pytest.raises(FMUStepError, match=r"^serializeFMUstate failed at t=0 s"):
+            p.serialize_state(state)
+
+
+def test_the_cli_corrector_option_keeps_the_rig_files_corrector_settings(monkeypatch, tmp_path, hopf_fmu):
+    """`trace --corrector NAME` changes the corrector, not its settings from the rig file."""
+    from cbc_master import cli, run
+
+    text = HOPF_RIG.read_text().replace('path = "HopfOscillator.fmu"', f'path = "{hopf_fmu}"')
+    text = text.replace("[continuation]", "[continuation]\ntarget_harmonics = 5\nuncertainty_target = 0.004")
+    rig = tmp_path / "r.toml"
+    rig.write_text(text)
+    seen = {}
+
+    def fake_run_trace(cfg, fmu, out, corrector=None, **kw):
+        seen["corrector"] = corrector
+        return {"evaluations": 0, "sim_time": 0.0, "wall_time": 0.0}
+
+    monkeypatch.setattr(run, "run_trace", fake_run_trace)
+    assert cli.main(["trace", "--rig", str(rig), "--out", str(tmp_path / "o"), "--corrector", "regression"]) == 0
+    c = seen["corrector"]
+    assert c.name == "regression" and c.harmonics == 5 and c.uncertainty_target == 0.004
+
+
+def test_a_location_through_a_plain_field_is_in_no_section_model():
+    from cbc_master.rig_file import Continuation, RigFile, _model_at
+
+    assert _model_at(("continuation", "A1_step", "x")) is None  # A1_step is a float, not a section
+    assert _model_at(("continuation", "x")) is Continuation
+    assert _model_at(("x",)) is RigFile
