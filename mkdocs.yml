@@ -65,6 +65,7 @@ nav:
       - Interface reference: fmu.md
       - In other hosts: fmu-hosts.md
   - The CBC master:
+      - The command line: cli.md
       - The rig file: rig-file.md
       - Bring your own FMU: bring-your-own-fmu.md
       - On a noisy rig: noisy-rig.md

@@ -7,6 +7,7 @@
     python benchmarks/mutation.py --include-reporting  # also mutate plots.py and study.py (see below)
     python benchmarks/mutation.py --without-survivor-tests   # the selection before tests/test_mutation_survivors.py
     python benchmarks/mutation.py --sample 500 --seed 1      # a uniform random sample of the mutants (see below)
+    python benchmarks/mutation.py --keep --sample 500 --seed 1   # the same sample: re-test what is not killed yet
 
 What it does, in a clone of the committed state (never in the working tree):
 
@@ -262,7 +263,14 @@ def main(argv: list[str] | None = None) -> int:
                     args.commit, args.tests_from)
         t0 = time.perf_counter()
         names = list(args.mutants)
-        if args.sample:
+        drawn = json.loads(sample_file.read_text()) if args.keep and sample_file.exists() else None
+        if args.sample and drawn and (drawn["seed"], len(drawn["sample"])) == (args.seed, args.sample):
+            # the same sample again (--keep): only what is not killed yet (unchecked, survived, no tests),
+            # e.g. after new tests were written against the survivors
+            done = results(clone)
+            names = [n for n in drawn["sample"] if done.get(n) not in KILLED]
+            print(f"sample of {len(drawn['sample'])} kept: re-testing the {len(names)} not killed yet")
+        elif args.sample:
             generate_only(clone)
             population = all_mutant_names(clone)
             names = sorted(random.Random(args.seed).sample(population, min(args.sample, len(population))))

@@ -72,9 +72,10 @@ def sweep_chains(start: float, step: float, down_to: float, up_to: float,
     return chains
 
 
-def _kick_request(p: float, gate, start: str = "auto") -> EvalRequest:
-    """The rig's kick at `p`, open loop: a cold start (the same run whether it continues a chain or not)."""
-    return EvalRequest(p, 0.0, 0.0, 1.0, control=False, kick=True, start=start, gate=gate)
+def _kick_request(p: float, gate) -> EvalRequest:
+    """The rig's kick at `p`, open loop: a cold start, so the same request (key, emulated noise,
+    result) whether it begins a sweep chain or stands alone (the trace's start)."""
+    return EvalRequest(p, 0.0, 0.0, 1.0, control=False, kick=True, start="continue", gate=gate)
 
 
 def _no_cycle(name: str, p: float, res: EvalResult, alive: float) -> str | None:
@@ -101,7 +102,7 @@ def _run_chain(runner, chain: SweepChain, step: float, alive: float, bisect: int
     rig = runner.rig
     msgs: list[str] = []
     c0 = runner.cost.copy()
-    res = runner.evaluate([_kick_request(chain.kick_at, gate, "continue")])[0]
+    res = runner.evaluate([_kick_request(chain.kick_at, gate)])[0]
     why = _no_cycle(cfg.parameter, chain.kick_at, res, alive)
     if why:
         return [], [], why, [f"open loop: {why}"]

@@ -59,6 +59,13 @@ class EvalRequest:
     decided_outside: tuple[float, float] | None = None  # (lo, hi): end the run once a period's A1 is below lo
                                                         # or above hi (the outcome is decided)
 
+    @property
+    def runs_on(self) -> bool:
+        """Does the result depend on the instance's state before it? Only for "continue" without a
+        kick or start values (those are cold starts whatever start says): such runs stay on their
+        instance, in order, and are never journaled as replayable."""
+        return self.start == "continue" and not (self.kick or self.start_values)
+
     def key(self) -> str:
         d = asdict(self)
         if d["decided_outside"] is None:  # keys of requests without it are those of before it existed

@@ -195,7 +195,7 @@ class EvaluationService:
         out: list[EvalResult | None] = [None] * len(requests)
         todo = []
         for i, r in enumerate(requests):
-            hit = self.journal.evals.get(r.key()) if self.journal and r.start != "continue" else None
+            hit = self.journal.evals.get(r.key()) if self.journal and not r.runs_on else None
             if hit is not None:
                 out[i] = self._count(r, EvalResult.from_dict(hit))
                 self.cost.replayed += 1
@@ -204,10 +204,10 @@ class EvaluationService:
         w0 = time.perf_counter()
         serial = self._pool is None and self._client is None
         # state-dependent runs (and everything, when serial) stay on the local instance, in order
-        local = todo if serial else [i for i in todo if requests[i].start == "continue"]
+        local = todo if serial else [i for i in todo if requests[i].runs_on]
         for i in local:
             self._finish(requests[i], self._local.evaluate(requests[i]).to_dict(), out, i)
-        todo = [] if serial else [i for i in todo if requests[i].start != "continue"]
+        todo = [] if serial else [i for i in todo if not requests[i].runs_on]
         if todo and self._pool is not None:
             futs = {(self._ahead.pop(requests[i].key(), None)
                      or self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i])): i
@@ -237,7 +237,7 @@ class EvaluationService:
             return
         for r in requests:
             k = r.key()
-            if r.start == "continue" or k in self._ahead or (self.journal and k in self.journal.evals):
+            if r.runs_on or k in self._ahead or (self.journal and k in self.journal.evals):
                 continue
             self._ahead[k] = self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, r)
 
@@ -295,7 +295,7 @@ class EvaluationService:
         return r
 
     def _finish(self, req: EvalRequest, res: dict, out: list, i: int) -> None:
-        if self.journal and req.start != "continue":
+        if self.journal and not req.runs_on:
             self.journal.append({"kind": "eval", "key": req.key(), "request": asdict(req), "result": res})
         r = out[i] = self._count(req, EvalResult.from_dict(res))
         if self.on_result:

@@ -196,3 +196,10 @@ def test_no_file_outside_results_mentions_the_external_spec_folder():
                 if EXTERNAL in line:
                     hits.append(f"{rel}:{i}: {line.strip()[:100]}")
     assert not hits, "mentions of the external folder:\n" + "\n".join(hits)
+
+
+def test_the_command_line_reference_is_the_parsers():
+    from cbc_master.cli import reference_markdown
+
+    text = (ROOT / "docs" / "cli.md").read_text()
+    assert reference_markdown() in text, "regenerate docs/cli.md from cbc_master.cli.reference_markdown()"

@@ -199,3 +199,45 @@ def test_a_location_through_a_plain_field_is_in_no_section_model():
     assert _model_at(("continuation", "A1_step", "x")) is None  # A1_step is a float, not a section
     assert _model_at(("continuation", "x")) is Continuation
     assert _model_at(("x",)) is RigFile
+
+
+def test_the_regression_corrector_keeps_each_setting_in_its_place():
+    from cbc_master.correctors import RegressionCorrector
+
+    c = RegressionCorrector(harmonics=3, release_until=0.25, max_evals=9, max_nodes=7, uncertainty_target=0.01,
+                            zero_problem="control")
+    assert (c.harmonics, c.release_until, c.max_evals, c.max_nodes, c.uncertainty_target, c.zero_problem) == \
+        (3, 0.25, 9, 7, 0.01, "control")
+
+
+def test_the_regression_correctors_noise_is_that_of_its_zero_problem():
+    from cbc_master.correctors import RegressionCorrector
+
+    r = SimpleNamespace(A1_sem=1e-3, R_sem=2e-3, control_error_sem=3e-3)
+    assert RegressionCorrector(zero_problem="control").sem(r) == 3e-3
+    assert RegressionCorrector(harmonics=2, zero_problem="amplitude").sem(r) == 2e-3   # R_mean with harmonics
+    assert RegressionCorrector(harmonics=0, zero_problem="amplitude").sem(r) == 1e-3
+
+
+def test_progress_lines_carry_a_clock_time(capsys):
+    from cbc_master.run import stderr_progress
+
+    stderr_progress("a message")
+    assert re.fullmatch(r"\[\d\d:\d\d:\d\d\] a message\n", capsys.readouterr().err)
+
+
+def test_the_default_rig_is_the_packaged_one_relative_to_a_folder_above_it(monkeypatch, tmp_path):
+    import importlib.util
+
+    from cbc_master.cli import default_rig
+
+    spec = importlib.util.find_spec("shimmy_fmu")
+    package = Path(list(spec.submodule_search_locations)[0]).resolve()
+    rig = package / "tyre_caster.rig.toml"
+    assert rig.is_file()
+    monkeypatch.chdir(package.parent)
+    assert default_rig() == f"{package.name}/tyre_caster.rig.toml"
+    monkeypatch.chdir(tmp_path)  # not above it: the absolute path
+    assert default_rig() == str(rig)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)  # not installed: the checkout's path
+    assert default_rig() == "fmu_src/tyre_caster.rig.toml"

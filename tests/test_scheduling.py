@@ -147,3 +147,21 @@ def test_a_trace_that_fails_beside_the_sweep_keeps_the_sweep_and_the_finished_po
     branches = [p["branch"] for p in doc["points"]]
     assert branches.count("stable-openloop") >= 5  # the whole sweep, finished in its thread
     assert branches.count("cbc") >= 2  # the branch start and the downward trace
+
+
+def test_a_kick_is_a_cold_start_journaled_and_replayed_even_when_it_begins_a_chain(hopf_fmu, tmp_path):
+    """A request that kicks (or gives start values) does not depend on the instance's state, whatever
+    its `start` says: the trace's own start kick is the sweep chain's kick request, key and noise alike."""
+    cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    kick = EvalRequest(-0.5, 0.0, 0.0, 1.0, control=False, kick=True, start="continue", gate=cfg.openloop.gate)
+    assert not kick.runs_on
+    assert EvalRequest(-0.5, 0.1, 0.0, 1.0, start="continue").runs_on
+    assert not EvalRequest(-0.5, 0.1, 0.0, 1.0, start="continue", start_values=(("x", 1.0),)).runs_on
+    journal = Journal(tmp_path / "j" / "journal.jsonl")
+    service = EvaluationService(cfg, hopf_fmu, journal)
+    first = service.evaluate([kick])[0]
+    again = service.evaluate([kick])[0]
+    service.close()
+    journal.close()
+    assert journal.evals.keys() == {kick.key()} and service.cost.replayed == 1
+    assert numbers(first) == numbers(again)
