@@ -168,3 +168,17 @@ def test_the_rig_files_options_reach_the_regression_corrector():
     corr = make_corrector("regression", c)
     assert (corr.harmonics, corr.zero_problem, corr.uncertainty_target) == (4, "control", 0.002)
     assert make_corrector("regression").harmonics == Continuation.model_fields["target_harmonics"].default
+
+
+def test_the_regression_root_lies_between_the_nodes_it_reports_as_its_bracket():
+    """The orbit's other measures are interpolated between the settled nodes nearest the fitted root
+    on either side: the reported bracket must straddle the root (weight in [0, 1])."""
+    from cbc_master.correctors import RegressionCorrector
+
+    for seed in range(10):
+        svc = NoisyService(rng=np.random.default_rng(seed))
+        sol = RegressionCorrector(uncertainty_target=1e-9).solve(svc, problem("parameter", 1.31))
+        (xa, ra), (xb, rb), w = sol.bracket
+        assert xa <= sol.value < xb and 0.0 <= w <= 1.0 and ra.settled and rb.settled
+        xs = sorted(x for x, _ in sol.released)
+        assert xa == max(x for x in xs if x <= sol.value) and xb == min(x for x in xs if x > sol.value)
