@@ -4,19 +4,27 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import matplotlib
 import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from .records import PointRecord
 
-from .records import PointRecord  # noqa: E402
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend, imported at first use: half a second that a run's
+    start-up need not wait for (``reproduce`` imports it in a thread while the trace runs)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def bifurcation_plot(points: list[PointRecord], path: str | Path, parameter: str, scale: float = 1.0,
                      unit: str = "", amplitude: str = "A1", marks: dict[str, float] | None = None,
                      title: str = "", rate_axis: bool = False) -> Path:
     """Amplitude (times `scale`) against the parameter: stable blue, unstable red, open-loop dots."""
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     draw_branch(ax, points, parameter, scale, unit, amplitude, marks, rate_axis)
     if title:
@@ -69,6 +77,7 @@ def orbit_figure(orbits: list[tuple[str, dict, str, float]], path: str | Path, s
     ``regions``: {"front": name, "rear": name, "split": name, "full": name, "half_length": a}.
     """
     rows = 3 if regions else 2
+    plt = pyplot()
     fig, axes = plt.subplots(rows, len(orbits), figsize=(4.2 * len(orbits), 3.1 * rows), squeeze=False)
     for j, (label, s, caption, period) in enumerate(orbits):
         t = np.asarray(s["t"]) - s["t"][0]

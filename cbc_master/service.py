@@ -173,6 +173,9 @@ class EvaluationService:
         self._pool = None
         self._client = None
         self._ahead: dict = {}  # request key -> future of a prefetched evaluation (local pool only)
+        # the cost account and anchors seen: evaluate may be called from two threads (a study's orbit
+        # runs beside its separatrix), each on the pool's workers
+        self._books = threading.Lock()
         if scheduler:
             try:
                 from dask.distributed import Client
@@ -191,14 +194,17 @@ class EvaluationService:
         return self._local.rig
 
     def evaluate(self, requests: list[EvalRequest]) -> list[EvalResult]:
-        """Results in request order; journal hits are free, new results are journaled on arrival."""
+        """Results in request order; journal hits are free, new results are journaled on arrival.
+        With a pool or cluster, callable from several threads at once (serially: one thread only,
+        the runs share the local instance)."""
         out: list[EvalResult | None] = [None] * len(requests)
         todo = []
         for i, r in enumerate(requests):
             hit = self.journal.evals.get(r.key()) if self.journal and not r.runs_on else None
             if hit is not None:
-                out[i] = self._count(r, EvalResult.from_dict(hit))
-                self.cost.replayed += 1
+                with self._books:
+                    out[i] = self._count(r, EvalResult.from_dict(hit))
+                    self.cost.replayed += 1
             else:
                 todo.append(i)
         w0 = time.perf_counter()
@@ -225,7 +231,8 @@ class EvaluationService:
             for f in as_completed(list(futs)):
                 i = futs[f]
                 self._finish(requests[i], f.result(), out, i)
-        self.cost.wall_time += time.perf_counter() - w0
+        with self._books:
+            self.cost.wall_time += time.perf_counter() - w0
         return out  # type: ignore[return-value]
 
     def prefetch(self, requests: list[EvalRequest]) -> None:
@@ -297,7 +304,8 @@ class EvaluationService:
     def _finish(self, req: EvalRequest, res: dict, out: list, i: int) -> None:
         if self.journal and not req.runs_on:
             self.journal.append({"kind": "eval", "key": req.key(), "request": asdict(req), "result": res})
-        r = out[i] = self._count(req, EvalResult.from_dict(res))
+        with self._books:
+            r = out[i] = self._count(req, EvalResult.from_dict(res))
         if self.on_result:
             self.on_result(req, r)
 

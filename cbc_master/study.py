@@ -12,7 +12,9 @@ import json
 import math
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
@@ -21,7 +23,7 @@ import numpy as np
 from .correctors import make_corrector
 from .evaluation import EvalRequest
 from .journal import Journal
-from .plots import draw_branch, orbit_figure, plt
+from .plots import draw_branch, orbit_figure, pyplot
 from .records import PointRecord, read_branch, write_branch
 from .rig import RigConfig, RigError
 from .rig_file import expand_placeholders
@@ -176,6 +178,7 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
         raise RigError(["--resume and --overwrite exclude each other"])
     fmu = ensure_fmu(cfg, progress)
     start_workers(cfg, fmu, workers)
+    threading.Thread(target=pyplot, name="import-pyplot", daemon=True).start()  # needed only for the figures
     boundary = LinearBoundary(cfg)
     try:
         work = out / "run"
@@ -193,7 +196,6 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     unstable = _unstable_side(points)
     cases = [(V, _interp(stable, V, "A1")) for V in st.separatrix_parameters]
     cases = [(V, A_s) for V, A_s in cases if math.isfinite(A_s)]
-    orbits = []
     K = make_corrector(cfg.continuation.corrector, cfg.continuation).harmonics  # hold as the trace did
     wanted = []
     for label, V, kind in st.orbits:
@@ -208,27 +210,46 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
             req = EvalRequest(near.parameter, near.A1_target, near.A0, near.omega, keep_series=True, harmonics=K)
             caption = f"unstable, CBC, {cfg.parameter}={near.parameter:.4g}"
         wanted.append((label, caption, req))
-    service.prefetch([w[2] for w in wanted])  # beside the separatrix's first round
+    scale, unit = st.angle_scale, st.angle_unit
+    regions = st.map.model_dump() if st.map else None
+
+    def orbit_runs() -> list:
+        """The orbit runs and their figure (orbits.png): [(label, series, caption, result)]."""
+        orbits = [(label, r.series, caption, r)
+                  for (label, caption, _), r in zip(wanted, service.evaluate([w[2] for w in wanted])) if r.series]
+        if orbits:
+            orbit_figure([(lab, s, cap, 2 * math.pi / r.omega) for lab, s, cap, r in orbits], out / "orbits.png",
+                         scale, unit, regions)
+        return orbits
+
+    # with workers, the orbit runs go beside the separatrix's first round and their figure is drawn
+    # (in a thread) while the later rounds run; serially, one after the other on the local instance
+    beside = ThreadPoolExecutor(1, thread_name_prefix="orbits") if service.pool_workers > 1 else None
+    if beside is not None:
+        service.prefetch([w[2] for w in wanted])
+        drawn = beside.submit(orbit_runs)
     lo, hi = st.separatrix_range
-    sep = separatrices(service, cases, st.separatrix_start, lo, hi, st.separatrix_time, st.separatrix_bisections,
-                       unstable={V: _interp(unstable, V, "A1") for V, _ in cases})
+    try:
+        sep = separatrices(service, cases, st.separatrix_start, lo, hi, st.separatrix_time,
+                           st.separatrix_bisections, unstable={V: _interp(unstable, V, "A1") for V, _ in cases})
+        orbits = drawn.result() if beside is not None else orbit_runs()
+    finally:
+        if beside is not None:
+            beside.shutdown(wait=True)
     for r in sep:
         V = r["parameter"]
         r["cbc_A1"] = _interp(unstable, V, "A1")
         r["cbc_rate_amplitude"] = _interp(unstable, V, "A1") * _interp(unstable, V, "omega")
         progress(f"separatrix at {cfg.parameter}={V}: initial {st.separatrix_start} in "
                  f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
-    for (label, caption, _), r in zip(wanted, service.evaluate([w[2] for w in wanted])):
-        if r.series:
-            orbits.append((label, r.series, caption, r))
     service.close()
     journal.close()
 
     # ---- figures ------------------------------------------------------------------------------------
-    scale, unit = st.angle_scale, st.angle_unit
     fold_ol = meta["fold_bracket_open_loop"][0][0] if meta["fold_bracket_open_loop"] else math.nan
     fold_cbc = min((p.parameter for p in unstable), default=math.nan)
     marks = {f"{cfg.parameter}_cr (linear)": lin["V_cr"], "fold (open loop)": fold_ol}
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
     draw_branch(axes[0], points, f"{cfg.parameter}", scale, unit, marks=marks)
     draw_branch(axes[1], points, f"{cfg.parameter}", scale, unit, marks=marks, rate_axis=True)
@@ -243,10 +264,6 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     fig.tight_layout()
     fig.savefig(out / "bifurcation.png", dpi=130)
     plt.close(fig)
-    regions = st.map.model_dump() if st.map else None
-    if orbits:
-        orbit_figure([(lab, s, cap, 2 * math.pi / r.omega) for lab, s, cap, r in orbits], out / "orbits.png", scale,
-                     unit, regions)
     write_branch(points, out, "bifurcation", {**meta, "linear": lin, "separatrix": sep})
 
     # ---- numbers for the report ---------------------------------------------------------------------
