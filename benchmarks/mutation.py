@@ -26,6 +26,9 @@ What it does, in a clone of the committed state (never in the working tree):
    with timeouts, "no tests" (mutants in code that no selected test reaches in-process) and
    survivors listed separately, per file, before and after excluding the reporting modules.
 
+Careful with --keep after editing tests: mutmut 3.10 then forgets the results of every mutant the
+changed tests reach, killed ones included, so a kept sample must be re-tested whole.
+
 Cost (2 cores, mutmut 3.10, commit a2f5f99): generating the 5071 mutants ~75 s, stats and clean run
 ~4 min, then ~60-150 mutants/min while the cheap ones last; after 28 min 3581 were done and the rest
 (the FMU-path functions, several seconds of simulation per mutant) would have taken well over the
@@ -104,6 +107,12 @@ TESTS = [
     "tests/test_cbc_known_answer.py::test_unstable_orbits_match_shooting",
     # a whole trace through a fold (reaches the fold tip), C plant, tunable parameter: ~13 s
     "tests/test_cbc_c_oscillator.py::test_unstable_branch_and_fold_match_shooting[tunable]",
+    "tests/test_docs_references.py::test_the_command_line_reference_is_the_parsers",
+    # how the workers are shared (capacity, prefetch, cold-start kicks): seconds each
+    "tests/test_scheduling.py::test_chains_held_to_a_capacity_never_run_more_at_once",
+    "tests/test_scheduling.py::test_a_prefetched_evaluation_is_the_one_evaluate_returns_counted_once",
+    "tests/test_scheduling.py::test_prefetch_without_a_pool_does_nothing",
+    "tests/test_scheduling.py::test_a_kick_is_a_cold_start_journaled_and_replayed_even_when_it_begins_a_chain",
 ]
 SURVIVOR_TESTS = "tests/test_mutation_survivors.py"  # tests written against the survivors of the first run
 MUTANT_TESTS = "tests/test_mutants_*.py"  # per-module tests written against later survivors (all of them, sorted)
