@@ -241,3 +241,72 @@ def test_the_default_rig_is_the_packaged_one_relative_to_a_folder_above_it(monke
     assert default_rig() == str(rig)
     monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)  # not installed: the checkout's path
     assert default_rig() == "fmu_src/tyre_caster.rig.toml"
+
+
+def test_a_chain_in_a_worker_runs_on_that_workers_rig_with_the_rig_files_settings(hopf_fmu):
+    from cbc_master.service import _chain_in_worker
+
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    unzip = str(extract_cached(hopf_fmu))
+
+    def chain(runner, mu):
+        r = runner.evaluate([EvalRequest(mu, 0.0, 0.0, 1.0, control=False, kick=True, gate=runner.cfg.openloop.gate)])
+        return runner.cfg.parameter, r[0].A1
+
+    (name, A1), cost = _chain_in_worker(cfg, str(hopf_fmu), unzip, chain, (-0.5,))
+    assert name == cfg.parameter and A1 > 0.1 and cost.evaluations == 1 and cost.sim_time > 0
+
+
+C_RIG = ROOT / "docs" / "examples" / "c_oscillator" / "c_oscillator.rig.toml"
+
+
+def test_every_restart_of_a_fixed_parameter_is_counted_where_it_happens(c_oscillator_fmus):
+    """A fixed parameter changes only by a new instance: each evaluation reports the restarts it made
+    (the anchor run's at a new value, one each), whatever ran before."""
+    from cbc_master.evaluation import Anchor
+
+    fmu = c_oscillator_fmus["fixed"]
+    cfg = RigConfig.from_toml(C_RIG)
+    ev = Evaluator(Rig(cfg, str(fmu), str(extract_cached(fmu))))
+    assert not ev.rig.tunable
+    got = []
+    for mu in (-0.5, -0.45, -0.4):
+        a = Anchor(mu, 0.5, 0.0, 6.0, 0.5, 0)
+        got.append(ev.evaluate(EvalRequest(mu, 0.5, 0.0, 6.0, anchor=a)).restarts)
+    assert got == [1, 1, 1] and ev.restarts == 3
+    # running on at another value of a fixed parameter is a restart too, in range or refused by name
+    r = ev.evaluate(EvalRequest(-0.42, 0.5, 0.0, 6.0, start="continue"))
+    assert r.restarts == 1 and r.error is None
+    bad = ev.evaluate(EvalRequest(5.0, 0.5, 0.0, 6.0, start="continue"))
+    assert bad.error and "outside the rig range [-1.0, 0.3]" in bad.error
+
+
+def test_a_run_is_decided_only_when_both_periods_are_strictly_outside_the_band():
+    from cbc_master.evaluation import _outside
+
+    P = lambda a: SimpleNamespace(A1=a)  # noqa: E731
+    assert _outside([P(0.09), P(0.05)], (0.1, 0.5)) and _outside([P(0.6), P(0.51)], (0.1, 0.5))
+    assert not _outside([P(0.5), P(0.6)], (0.1, 0.5))   # on the edge: not outside
+    assert not _outside([P(0.1), P(0.05)], (0.1, 0.5))
+    assert not _outside([P(0.05), P(0.6)], (0.1, 0.5))  # one each side: a transient
+
+
+def test_coloured_noise_of_unit_rms_is_noise_and_of_zero_rms_is_silence():
+    import numpy as np
+
+    from cbc_master.rig_emulator import _ColouredNoise
+
+    rng = np.random.default_rng(3)
+    unit = _ColouredNoise(1.0, 20.0, 0.005)
+    xs = np.array([unit.next(rng) for _ in range(20000)])
+    assert 0.9 < float(np.sqrt(np.mean(xs ** 2))) < 1.1
+    silent = _ColouredNoise(0.0, 20.0, 0.005)
+    state = rng.bit_generator.state
+    assert [silent.next(rng) for _ in range(5)] == [0.0] * 5
+    assert rng.bit_generator.state == state  # silence draws nothing (other channels' streams unchanged)
+
+
+def test_a_location_below_a_plain_field_is_in_no_section_model_either():
+    from cbc_master.rig_file import _model_at
+
+    assert _model_at(("continuation", "A1_step", "x", "y")) is None
