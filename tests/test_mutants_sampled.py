@@ -310,3 +310,20 @@ def test_a_location_below_a_plain_field_is_in_no_section_model_either():
     from cbc_master.rig_file import _model_at
 
     assert _model_at(("continuation", "A1_step", "x", "y")) is None
+
+
+def test_a_release_is_held_beyond_another_part_of_the_branch_only_if_one_lies_between():
+    """_crosses_branch: does the branch, except its last two segments, pass the parameter p strictly
+    between the two amplitudes? Here a branch that turns (a fold): its lower part passes p = 1.0 at
+    A1 = 0.3 (segment 0.9-1.1), its upper part comes back over p = 1.0 at A1 = 0.7."""
+    from cbc_master.continuation import _crosses_branch
+
+    pt = lambda p, a: SimpleNamespace(parameter=p, A1=a)  # noqa: E731
+    history = [pt(0.9, 0.2), pt(1.1, 0.4), pt(1.2, 0.5), pt(1.1, 0.6), pt(1.0, 0.7), pt(0.95, 0.75)]
+    assert _crosses_branch(history, 1.0, 0.6, 0.25)      # 0.3 lies between 0.25 and 0.6
+    assert _crosses_branch(history, 1.0, 0.25, 0.6)      # either order
+    assert not _crosses_branch(history, 1.0, 0.6, 0.35)  # 0.3 is outside [0.35, 0.6]
+    assert not _crosses_branch(history, 1.3, 0.0, 1.0)   # nothing of the branch at p = 1.3
+    # the last two segments (the new point's own neighbourhood) do not count: the upper part is there
+    assert not _crosses_branch(history, 0.97, 0.65, 0.8)
+    assert not _crosses_branch(history[:3], 1.0, 0.0, 1.0)  # too short to have an earlier part
