@@ -204,3 +204,13 @@ def test_journal_lock_is_released_on_close(tmp_path):
         Journal(tmp_path / "j.jsonl", "resume")
     j.close()
     Journal(tmp_path / "j.jsonl", "resume").close()
+
+
+def test_a_finished_run_says_how_the_parameter_moved_and_why_each_trace_stopped(ref):
+    _, out, _ = ref
+    meta = json.loads((out / "branch.json").read_text())["meta"]
+    assert meta["status"] == "ok" and meta["error"] is None
+    assert meta["parameter_path"] == "tunable: set between steps of one instance"
+    # the small rig's sweep window is [-0.6, -0.45]: both traces stop when they leave it, and say so
+    assert set(meta["stop_reasons"]) == {"down", "up"}
+    assert all(why.startswith("mu left [-0.6, -0.45]") for why in meta["stop_reasons"].values())
