@@ -26,6 +26,12 @@ What it does, in a clone of the committed state (never in the working tree):
    with timeouts, "no tests" (mutants in code that no selected test reaches in-process) and
    survivors listed separately, per file, before and after excluding the reporting modules.
 
+Known hang: mutmut forks each mutant's test process from a parent that has run the tests once, so
+a test using a worker pool (workers=2) may meet the parent's pool in the child and wait for ever;
+mutmut's limit is on CPU seconds, which a waiting process does not use. Seen for two mutants of
+EvaluationService.evaluate (session 5); kill such a child by hand: it then counts as killed, which it
+is not, so leave it out of the ratio (or stop the run there, as that session did).
+
 Careful with --keep after editing tests: mutmut 3.10 then forgets the results of every mutant the
 changed tests reach, killed ones included, so a kept sample must be re-tested whole.
 
