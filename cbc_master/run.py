@@ -65,7 +65,7 @@ class _SweepBeside:
     all. Serial (or on Dask) the sweep simply runs first. The points are the same either way."""
 
     def __init__(self, service: EvaluationService, journal: Journal, progress: Callable[[str], None]):
-        self._service, self._journal, self._progress = service, journal, progress
+        self._service = service
         self._tracing = threading.Event()
         self._thread: ThreadPoolExecutor | None = None
         self._future = None

@@ -80,13 +80,14 @@ def start_workers(cfg: RigConfig, fmu_path: str | Path, workers: int) -> None:
         return
     from .fmu import extract_cached
 
-    unzip_dir = str(extract_cached(fmu_path))
     pool = _shared_pool(workers)
     key = (id(pool), str(fmu_path), repr(cfg))
-    if key not in _WARMED:
-        _WARMED.add(key)
-        for _ in range(workers):
-            pool.submit(_warm_worker, cfg, str(fmu_path), unzip_dir)
+    if key in _WARMED:  # (reproduce starts them, then its trace asks again)
+        return
+    _WARMED.add(key)
+    unzip_dir = str(extract_cached(fmu_path))
+    for _ in range(workers):
+        pool.submit(_warm_worker, cfg, str(fmu_path), unzip_dir)
 
 
 @atexit.register
