@@ -337,6 +337,9 @@ def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[
                 dep = settling(r, noise)
             if dep.verdict != "towards" or _crosses_branch(history, p_new, orbit.A1, r.A1):
                 dep = replace(dep, verdict="within noise")
+            # a rate from so far off averages the contraction over a nonlinear stretch (on the averaged
+            # plant of tests/amplitude_plant.py 1.5 x the exponent): an estimate, not a measured exponent
+            dep = replace(dep, rate_err=math.nan)
             if math.isfinite(dep.d0):
                 (below if dep.d0 < 0 else above).append(dep)
             if dep.verdict == "towards" and decided_by is None:
@@ -416,13 +419,14 @@ def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_
     if bracket is None:
         return None
     lo_A, hi_A, phi_lo, phi_hi = bracket
+    half_width = max(half_width, 0.5 * (hi_A - lo_A))  # the root lies in the walk's last step: reach all of it
     if bracketing:
         centre = lo_A + (hi_A - lo_A) * phi_lo / (phi_lo - phi_hi) if phi_hi < 0 else 0.5 * (lo_A + hi_A)
         # hold from near the root, not from the stable orbit: a hold that must travel far is not settled
         # to the accuracy of Phi when the gate lets it go
         anchor = Anchor(p, centre, stable.A0, stable.omega, anchor_time, K)
     else:
-        centre, half_width = 0.5 * (lo_A + hi_A), max(half_width, 0.5 * (hi_A - lo_A))
+        centre = 0.5 * (lo_A + hi_A)
     prob = Problem("amplitude", p, centre, half_width,
                    stable.A0, stable.omega, anchor, (A1_floor, stable.A1), K, offset=certificate_offset(service, centre),
                    release=service.cfg.continuation.certificate_periods)

@@ -114,7 +114,8 @@ class Departure:
     fitted rate is the orbit's leading Floquet exponent lambda (ln|multiplier| / period)."""
 
     d0: float          # held amplitude minus the orbit's at the switch-off [angle]
-    rate: float        # d ln|d| / dt [1/s]: > 0 away from the orbit, < 0 towards it (a bound if rate_err is nan)
+    rate: float        # d ln|d| / dt [1/s]: > 0 away from the orbit, < 0 towards it (a bound, or a
+                       # large-offset estimate, if rate_err is nan)
     rate_err: float    # its standard error [1/s]
     verdict: str       # "away", "towards" or "within noise"
     periods: int = 0   # released periods the verdict rests on
