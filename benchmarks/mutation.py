@@ -102,6 +102,7 @@ CLONE_FAILS = [
 TESTS = [
     "tests/test_certificate.py",
     "tests/test_correctors_fake.py",
+    "tests/test_continuation_folds.py",   # the fold, corner and stiff paths on the averaged plant (~1 s)
     "tests/test_rig_file.py",
     "tests/test_properties.py",
     "tests/test_cbc_master.py",
