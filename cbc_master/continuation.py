@@ -385,11 +385,20 @@ def certificate_offset(service: EvaluationService, A1: float) -> float:
 def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
                           anchor_time: float, corrector: Corrector | None = None, release_periods: float = 6.0,
                           A1_floor: float = 1e-3, progress: Progress = _quiet) -> PointRecord | None:
+    """The unstable orbit below the stable one (None if there is none): :func:`branch_entry`'s point."""
+    return branch_entry(service, stable, walk_step, half_width, anchor_time, corrector, release_periods, A1_floor,
+                        progress)[0]
+
+
+def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
+                 anchor_time: float, corrector: Corrector | None = None, release_periods: float = 6.0,
+                 A1_floor: float = 1e-3, progress: Progress = _quiet) -> tuple[PointRecord | None, str]:
     """At the stable orbit's parameter, lower the target amplitude until Phi changes sign, then
     solve for the unstable orbit's target amplitude (seed Sect. 4.1). For the bracket corrector the
     walk's steps grow by half each time (the unstable orbit may lie far below the stable one), the
     root is first placed by the secant of the walk's last two values of Phi and held from there;
-    the mesh correctors get the seed's even walk and the bracket's midpoint (their contracts)."""
+    the mesh correctors get the seed's even walk and the bracket's midpoint (their contracts).
+    Returns (point, "") or (None, why there is none: no sign change, or none the corrector accepts)."""
     corrector = corrector or make_corrector(DEFAULT_CORRECTOR)
     bracketing = isinstance(corrector, BracketCorrector)
     p = stable.parameter
@@ -417,7 +426,8 @@ def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_
         else:
             break
     if bracket is None:
-        return None
+        return None, (f"Phi kept its sign from A1_target={stable.A1 - walk_step:.4g} down to {A:.4g} (no unstable orbit "
+                      f"below the stable one at {service.cfg.parameter}={p:.6g})")
     lo_A, hi_A, phi_lo, phi_hi = bracket
     half_width = max(half_width, 0.5 * (hi_A - lo_A))  # the root lies in the walk's last step: reach all of it
     if bracketing:
@@ -432,9 +442,10 @@ def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_
                    release=service.cfg.continuation.certificate_periods)
     sol = corrector.solve(service, prob)
     if sol is None:
-        return None
+        return None, (f"Phi changed sign between A1_target={lo_A:.4g} and {hi_A:.4g}, but the {corrector.name} "
+                      "corrector found no root there it accepts")
     return _accept(service, prob, sol, [], corrector, anchor, release_periods, c0,
-                   "branch start from the stable orbit")[0]
+                   "branch start from the stable orbit")[0], ""
 
 
 def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, anchor: Anchor,
@@ -613,4 +624,5 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
     return new, reason
 
 
-__all__ = ["SweepResult", "Certificate", "open_loop_sweep", "enter_unstable_branch", "trace", "certify"]
+__all__ = ["SweepResult", "Certificate", "open_loop_sweep", "enter_unstable_branch", "branch_entry", "trace",
+           "certify"]

@@ -25,7 +25,7 @@ from .journal import Journal
 from .records import PointRecord, read_branch, write_atomic
 from .rig import RigConfig, RigError
 from .rig_file import parse_rig
-from .run import run_trace, stderr_progress
+from .run import TraceFailed, run_trace, stderr_progress
 from .service import EvaluationService
 from .study import _interp, _unstable_side, ensure_fmu, separatrices
 
@@ -187,14 +187,19 @@ def noise_study(rig_path: str | Path, out: str | Path = "results", reference: st
         d_rms = ns.disturbance_relative * plant
     configs = [noisy_config(cfg, level, d_rms) for level in levels]  # every level validated before any work
     results = []
+    failed: dict[float, str] = {}
     for level, noisy in zip(levels, configs):
         where = out / "noise" / _level_name(level)
         progress(f"noise level {level:g}: {noisy.file.emulator.model_dump()}")
-        meta = run_trace(noisy, fmu, where, resume=resume, overwrite=overwrite, workers=workers, progress=progress)
-        _, pts = read_branch(where / "branch.json")
+        try:
+            run_trace(noisy, fmu, where, resume=resume, overwrite=overwrite, workers=workers, progress=progress)
+        except TraceFailed as e:  # a level whose noise hides the branch is a row of the table, not the study's end
+            failed[level] = str(e)
+            progress(f"noise level {level:g}: the trace failed ({e}); its row says so, the next level runs")
+        meta, pts = read_branch(where / "branch.json")  # what was finished, also of a failed trace
         errs = branch_errors(pts, ref_points)
         sep = []
-        if ns.separatrix and cfg.study is not None and cfg.study.separatrix_parameters:
+        if level not in failed and ns.separatrix and cfg.study is not None and cfg.study.separatrix_parameters:
             sep = _separatrix(noisy, fmu, cfg, pts, where, resume, overwrite, workers)
         results.append(_summary(level, noisy, meta, pts, errs, plant, sep))
         r = results[-1]
@@ -211,6 +216,9 @@ def noise_study(rig_path: str | Path, out: str | Path = "results", reference: st
     if report.is_file():
         write_atomic(report, with_noise_section(report.read_text(), table))
     progress(f"wrote {out / 'noise_study.png'}, {out / 'noise_study.md'}, {out / 'noise_study.json'}")
+    if failed:
+        raise TraceFailed("noise study: the trace failed at " + "; ".join(f"level {k:g} ({v})" for k, v in failed.items())
+                          + f"; the other levels are complete, every row is in {out / 'noise_study.md'}")
     return doc
 
 
@@ -248,7 +256,8 @@ def _summary(level: float, noisy: RigConfig, meta: dict, pts: list[PointRecord],
     emu = noisy.file.emulator
     labels = {k: sum(p.stability == k for p in cbc) for k in ("unstable", "stable", "undetermined")}
     return {
-        "level": level, "emulator": emu.model_dump(mode="json"),
+        "level": level, "status": meta.get("status", "ok"), "error": meta.get("error"),
+        "emulator": emu.model_dump(mode="json"),
         "disturbance_fraction_of_plant_rms": emu.disturbance_rms / plant if plant and math.isfinite(plant) else None,
         "points": len(cbc), "covered": len(covered),
         "lowest_unstable_A1": lowest.A1 if lowest else math.nan,
@@ -324,14 +333,17 @@ def _markdown(cfg: RigConfig, doc: dict, rig_path, quick: bool) -> str:
         e = r["emulator"]
         frac = r["disturbance_fraction_of_plant_rms"]
         lab = r["labels"]
+        failed = " (trace failed)" if r.get("status", "ok") != "ok" else ""
         lines.append(
-            f"| {f(r['level'])} | {f(scale * e['angle_noise'])} {unit} | {e['counts_per_revolution']} | "
+            f"| {f(r['level'])}{failed} | {f(scale * e['angle_noise'])} {unit} | {e['counts_per_revolution']} | "
             f"{f(e['disturbance_rms'])} ({'n/a' if frac is None else f(100 * frac, 2) + ' %'}) | {e['latency']} steps | "
             f"{r['points']} ({r['covered']}) | {f(scale * r['lowest_unstable_A1'])} {unit} at {P} = "
             f"{f(r['lowest_unstable_parameter'], 5)} | {f(100 * r['max_distance'])} / {f(100 * r['median_distance'])} % | "
             f"{f(100 * r['max_error_at_parameter'])} % | "
             f"{f(100 * r['inside_fraction'], 3)} % | {lab['unstable']} / {lab['stable']} / {lab['undetermined']} | "
             f"{f(r['evaluations_per_point'])}, {f(r['sim_time_per_point'])} |")
+    lines += [f"\nLevel {f(r['level'])}: the trace failed ({r['error']}); its row has what was finished."
+              for r in doc["levels"] if r.get("status", "ok") != "ok"]
     seps = [(r["level"], s) for r in doc["levels"] for s in r["separatrix"]]
     if seps:
         lines += ["", "Open-loop separatrix experiment on the same noisy rig (the seed's Sect. 4.2): the initial "

@@ -15,7 +15,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
-from .continuation import enter_unstable_branch, kicked_orbit, open_loop_sweep, trace
+from .continuation import branch_entry, kicked_orbit, open_loop_sweep, trace
 from .correctors import Corrector
 from .journal import Journal
 from .plots import bifurcation_plot
@@ -210,10 +210,10 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         if start is None:
             reasons["start"] = f"no stable orbit at {cfg.parameter}={c.start} to start from: {why_not}"
         else:
-            p0 = enter_unstable_branch(service, start, c.walk_step or 2 * c.A1_step, c.dA, c.anchor_time, corrector,
-                                       progress=progress)
+            p0, why_not = branch_entry(service, start, c.walk_step or 2 * c.A1_step, c.dA, c.anchor_time, corrector,
+                                        progress=progress)
             if p0 is None:
-                reasons["start"] = "no unstable orbit found below the stable one"
+                reasons["start"] = why_not
             else:
                 new_points.append(p0)
                 progress(f"branch start: {cfg.parameter}={p0.parameter:.5g} A1={p0.A1:.5g} ({p0.stability})")

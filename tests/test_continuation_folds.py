@@ -213,3 +213,22 @@ def test_a_release_held_beyond_another_part_of_the_branch_decides_nothing():
     assert free.stability == "stable" and ": towards / towards" in free.stability_method
     assert held_across.stability == "stable" and ": within noise / towards" in held_across.stability_method
     assert held_across.exponent == pytest.approx(free.growth_above)
+
+
+def test_no_branch_entry_says_whether_phi_kept_its_sign_or_the_corrector_refused_the_root():
+    from cbc_master.continuation import branch_entry
+    from cbc_master.correctors import BracketCorrector
+
+    beyond_hopf = AmplitudePlant()  # mu > 0: the stable orbit is the only one
+    pt, why = branch_entry(beyond_hopf, beyond_hopf.stable_point(0.1), 0.08, 0.02, 10.0, make_corrector("bracket"))
+    assert pt is None and why.startswith("Phi kept its sign") and "mu=0.1" in why
+
+    class Refusing(BracketCorrector):
+        def solve(self, service, problem):
+            return None
+
+    plant = AmplitudePlant()
+    pt, why = branch_entry(plant, plant.stable_point(MU0), 0.08, 0.02, 10.0, Refusing())
+    assert pt is None and why.startswith("Phi changed sign between") and "bracket corrector found no root" in why
+    lo, hi = map(float, re.search(r"A1_target=(\S+) and (\S+),", why).groups())
+    assert lo < branch_A(MU0, -1) < hi

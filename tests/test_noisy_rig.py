@@ -191,3 +191,29 @@ continuation = { corrector = "regression", zero_problem = "control", certificate
     assert report.startswith("# report\n\ntext\n") and "## Noise study" in report
     table = (tmp_path / "out" / "noise_study.md").read_text()
     assert table in report and "| 1 |" in table
+
+
+def test_a_noise_level_whose_trace_fails_is_a_row_of_the_study_not_its_end(hopf_fmu, tmp_path, capsys):
+    """At 100 x the disturbance the noise hides the unstable orbit: that level's row says the trace
+    failed and why, the level after it still runs, and the command exits 3 (not a success)."""
+    from cbc_master import cli
+
+    clean = small_rig(tmp_path, hopf_fmu)
+    run_trace(RigConfig.from_toml(clean), hopf_fmu, tmp_path / "out" / "run", progress=quiet)
+    rig = tmp_path / "study.toml"
+    rig.write_text(clean.read_text() + """
+[noise_study]
+levels = [100.0, 1.0]
+emulator = { seed = 2, angle_noise = 2e-3, disturbance_rms = 0.2, latency = 1, rate = "measured", rate_noise = 5e-3 }
+measure = { tol_sigma = 3.0, sem_relative = 0.01, rate_hysteresis = 0.02 }
+continuation = { corrector = "regression", zero_problem = "control", certificate_sides = 2 }
+""")
+    code = cli.main(["noise-study", "--rig", str(rig), "--out", str(tmp_path / "out"), "--workers", "1"])
+    err = capsys.readouterr().err
+    assert code == 3 and "the trace failed at level 100 (" in err and "level 1 " not in err
+    doc = json.loads((tmp_path / "out" / "noise_study.json").read_text())
+    failed, fine = doc["levels"]
+    assert failed["status"] == "failed" and "could not be entered" in failed["error"] and failed["points"] == 0
+    assert fine["status"] == "ok" and fine["error"] is None and fine["points"] >= 3
+    table = (tmp_path / "out" / "noise_study.md").read_text()
+    assert "| 100 (trace failed) |" in table and "| 1 |" in table and "Level 100: the trace failed" in table
