@@ -61,11 +61,15 @@ class SweepChain:
 
 def sweep_chains(start: float, step: float, down_to: float, up_to: float,
                  kicks: tuple[float, ...] = ()) -> list[SweepChain]:
-    """Down from `start`; up from `start`, started again by a kick at each of `kicks` (put on the
-    sweep's grid start + k step), each chain ending a step before the next one starts."""
-    grid = sorted({start + round((k - start) / step) * step for k in kicks if start < k <= up_to + 1e-12})
-    chains = [SweepChain(start, -1, down_to)]
-    ups = [start, *grid]
+    """Down from `start` and up from `start`, each started again by a kick at every one of `kicks`
+    on its side (put on the sweep's grid start + k step), each chain ending a step before the next
+    one starts. Why: chains are the sweep's unit of parallel work; shorter ones keep both workers
+    busy to the end. The down chains come first (the one from `start` is the sweep's own kick)."""
+    grid = {start + round((k - start) / step) * step for k in kicks}
+    downs = [start, *sorted((k for k in grid if down_to - 1e-12 <= k < start), reverse=True)]
+    ups = [start, *sorted(k for k in grid if start < k <= up_to + 1e-12)]
+    chains = [SweepChain(k, -1, downs[i + 1] + 0.5 * step if i + 1 < len(downs) else down_to)
+              for i, k in enumerate(downs)]
     for i, k in enumerate(ups):
         until = ups[i + 1] - 0.5 * step if i + 1 < len(ups) else up_to
         chains.append(SweepChain(k, +1, until, record_kick=i > 0))

@@ -283,9 +283,10 @@ class OpenLoop(Section):
     alive: NonNegative = _unit("angle", "below this amplitude the cycle has disappeared", default=0.0)
     bisect: Annotated[int, Ge(0), Le(30)] = _unit("", "bisections of the bracket where the cycle is lost",
                                                   default=3)
-    kicks: list[Finite] = _unit("parameter", "where the upward sweep starts again from a kick (put on the sweep's "
-                                "grid); the chains between run at once with workers. Each must be a parameter "
-                                "where the kick lands on the branch being swept", default_factory=list)
+    kicks: list[Finite] = _unit("parameter", "where the sweep starts again from a kick (put on the sweep's grid; "
+                                "above start it goes up from there, below start down); the chains between run at "
+                                "once with workers. Each must be a parameter where the kick lands on the branch "
+                                "being swept", default_factory=list)
     window: Annotated[int, Ge(2), Le(100)] = _unit("periods", "gate window of open-loop runs", default=8)
     tol_amplitude: Positive = _unit("angle", "gate tolerance on A1 of open-loop runs", default=2e-3)
     tol_omega: Positive = _unit("1", "gate tolerance on omega (relative) of open-loop runs", default=5e-3)
@@ -295,9 +296,10 @@ class OpenLoop(Section):
     def _ordered(self) -> "OpenLoop":
         if not self.down_to <= self.start <= self.up_to:
             raise ValueError(f"start={self.start} must lie in [down_to, up_to] = [{self.down_to}, {self.up_to}]")
-        bad = [k for k in self.kicks if not self.start < k <= self.up_to]
+        bad = [k for k in self.kicks if not (self.down_to <= k <= self.up_to and k != self.start)]
         if bad:
-            raise ValueError(f"kicks={bad} must lie in (start, up_to] = ({self.start}, {self.up_to}]")
+            raise ValueError(f"kicks={bad} must lie in [down_to, up_to] = [{self.down_to}, {self.up_to}] "
+                             f"and differ from start={self.start}")
         return self
 
     @property

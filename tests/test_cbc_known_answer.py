@@ -129,3 +129,16 @@ def test_every_cbc_point_is_certified_as_shooting_says_with_its_floquet_exponent
             assert p["exponent"] == pytest.approx(lam, rel=0.10), (p["parameter"], p["stability_method"])
             checked += 1
     assert checked >= 8
+
+
+def test_kicks_on_both_sides_split_the_sweep_into_chains_with_the_same_orbits(service, cfg, sweep):
+    """Kicks above and below the start (shorter chains: the unit of parallel work) land on the same
+    stable branch: the same grid, each orbit the same within the gate's tolerance, the same fold."""
+    ol = cfg.openloop
+    split = open_loop_sweep(service, ol.start, ol.step, ol.down_to, ol.up_to, ol.alive, bisect=4,
+                            kicks=(-0.8, -0.35))
+    assert [round(p.parameter, 9) for p in split.points] == [round(p.parameter, 9) for p in sweep.points]
+    for a, b in zip(split.points, sweep.points):
+        assert a.A1 == pytest.approx(b.A1, abs=3 * ol.tol_amplitude)
+    ((alive, gone),), ((alive0, gone0),) = split.lost_between, sweep.lost_between
+    assert (alive, gone) == (pytest.approx(alive0, abs=1e-12), pytest.approx(gone0, abs=1e-12))

@@ -187,10 +187,10 @@ def test_the_sweep_start_and_its_kicks_are_ordered():
     d["openloop"].update(start=-1.4)
     d["continuation"]["start"] = -1.4
     assert parse_rig(d).openloop.start == -1.4  # the ends are inside
-    assert problems(lambda d: d["openloop"].update(kicks=[-0.5])) == \
-        ["r.toml: [openloop]: kicks=[-0.5] must lie in (start, up_to] = (-0.5, -0.2]"]
-    assert problems(lambda d: d["openloop"].update(kicks=[-0.3, -0.1, -0.6])) == \
-        ["r.toml: [openloop]: kicks=[-0.1, -0.6] must lie in (start, up_to] = (-0.5, -0.2]"]
+    in_range = "must lie in [down_to, up_to] = [-1.4, -0.2] and differ from start=-0.5"
+    assert problems(lambda d: d["openloop"].update(kicks=[-0.5])) == [f"r.toml: [openloop]: kicks=[-0.5] {in_range}"]
+    assert problems(lambda d: d["openloop"].update(kicks=[-0.3, -0.1, -0.6, -1.5, -1.4])) == \
+        [f"r.toml: [openloop]: kicks=[-0.1, -1.5] {in_range}"]
     d = copy.deepcopy(DOC)
     d["openloop"]["kicks"] = [-0.2, -0.45]
     ol = parse_rig(d).openloop

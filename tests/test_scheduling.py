@@ -6,6 +6,8 @@ import json
 import time
 from pathlib import Path
 
+import pytest
+
 from test_cbc_master import branch_numbers, small_rig
 
 from cbc_master.evaluation import EvalRequest
@@ -165,3 +167,21 @@ def test_a_kick_is_a_cold_start_journaled_and_replayed_even_when_it_begins_a_cha
     journal.close()
     assert journal.evals.keys() == {kick.key()} and service.cost.replayed == 1
     assert numbers(first) == numbers(again)
+
+
+def test_sweep_chains_visit_every_grid_point_once_down_chains_first():
+    from cbc_master.continuation import sweep_chains
+
+    start, step, lo, hi = 1.5, 0.02, 0.9, 2.4
+    chains = sweep_chains(start, step, lo, hi, kicks=(1.3, 1.7, 2.1, 1.1049))
+    assert [(c.kick_at, c.direction) for c in chains][:4] == [(1.5, -1), (pytest.approx(1.3), -1),
+                                                               (pytest.approx(1.1), -1), (1.5, +1)]
+    visited = []
+    for c in chains:
+        p = c.kick_at if c.record_kick else c.kick_at + c.direction * step
+        while (p - c.until) * c.direction <= 1e-12:  # as _run_chain steps
+            visited.append(round(p, 9))
+            p += c.direction * step
+    grid = [round(lo + k * step, 9) for k in range(round((hi - lo) / step) + 1)]
+    assert sorted(visited) == grid  # each once: no chain runs into the next one's kick
+    assert sweep_chains(start, step, lo, hi) == [type(chains[0])(start, -1, lo), type(chains[0])(start, +1, hi, False)]
