@@ -327,3 +327,80 @@ def test_a_release_is_held_beyond_another_part_of_the_branch_only_if_one_lies_be
     # the last two segments (the new point's own neighbourhood) do not count: the upper part is there
     assert not _crosses_branch(history, 0.97, 0.65, 0.8)
     assert not _crosses_branch(history[:3], 1.0, 0.0, 1.0)  # too short to have an earlier part
+
+
+# ---- survivors of the third sample (seed 3) -------------------------------------------------------
+def test_the_command_reference_has_a_section_and_every_option_of_each_command():
+    import argparse
+
+    from cbc_master.cli import build_parser, reference_markdown
+
+    text = reference_markdown()
+    sub = next(a for a in build_parser(rig_default="x")._actions if isinstance(a, argparse._SubParsersAction))
+    for name, parser in sub.choices.items():
+        section = text.split(f"### `cbc-master {name}`")[1].split("### ")[0]
+        for a in parser._actions:
+            if a.option_strings and "-h" not in a.option_strings:
+                assert f"| `{a.option_strings[0]}" in section, (name, a.option_strings)
+    assert text.count("### `cbc-master ") == len(sub.choices) == 4
+
+
+def test_a_failing_state_release_is_a_named_fmu_error(hopf_fmu, monkeypatch):
+    from fmpy.fmi1 import FMICallException
+
+    from cbc_master.fmu import FMUStepError, PlantFMU
+
+    with PlantFMU(hopf_fmu) as p:
+        p.instantiate()
+        state = p.get_state()
+
+        def refuse(*args):
+            raise FMICallException("fmi2FreeFMUstate", 3)
+
+        monkeypatch.setattr(p._slave, "freeFMUstate", refuse)
+        with pytest.raises(FMUStepError, match=r"^freeFMUstate failed at t=0 s"):
+            p.free_state(state)
+
+
+def test_the_parabola_root_is_the_one_nearest_the_linear_root_or_the_linear_root_itself():
+    from cbc_master.correctors import _parabola_root
+
+    # Phi = (x - 0.2)(x - 0.8) sampled at 0, 1 and 0.5: both roots lie in (0, 1); the one nearest the
+    # linear guess is taken, whichever is smaller
+    f = lambda x: (x - 0.2) * (x - 0.8)  # noqa: E731
+    a, b, c = (0.0, None, f(0.0)), (1.0, None, f(1.0)), (0.5, None, f(0.5))
+    assert _parabola_root([a, b, c], a, b, 0.7) == pytest.approx(0.8)
+    assert _parabola_root([a, b, c], a, b, 0.3) == pytest.approx(0.2)
+    # a parabola with no root between a and b: the linear root
+    g = lambda x: x * x + 1.0  # noqa: E731
+    a, b, c = (0.0, None, g(0.0)), (1.0, None, g(1.0)), (0.5, None, g(0.5))
+    assert _parabola_root([a, b, c], a, b, 0.4) == 0.4
+
+
+def test_the_branch_slope_through_three_points_is_the_parabolas_tangent():
+    from cbc_master.continuation import _branch_slope
+
+    pt = lambda p: SimpleNamespace(parameter=p, A1=p * p)  # noqa: E731  on the branch A = p^2
+    slope, err = _branch_slope([pt(1.0), pt(1.5)], 2.0, 4.0)
+    assert slope == pytest.approx(4.0) and err == pytest.approx(abs(4.0 - 3.5))  # tangent 2p; secant 3.5
+    slope, err = _branch_slope([pt(1.5)], 2.0, 4.0)
+    assert slope == pytest.approx(3.5) and err == pytest.approx(0.25 * 3.5)
+
+
+def test_a_point_certified_at_its_root_names_its_corrector():
+    """Mesh correctors have no bracket: their point is certified by three evaluations at the root."""
+    import math
+
+    from amplitude_plant import AmplitudePlant, branch_A
+
+    from cbc_master.continuation import enter_unstable_branch
+    from cbc_master.correctors import make_corrector
+
+    plant = AmplitudePlant()
+    stable = plant.stable_point(-0.1)
+    seed = make_corrector("seed")
+    p = enter_unstable_branch(plant, stable, 0.1, 0.02, 10.0, seed)
+    assert p.corrector == seed.name == "seed-surrogate" and p.A1 == pytest.approx(branch_A(-0.1, -1), rel=5e-3)
+    walk = plant.seen[0]
+    assert walk.anchor.omega == stable.omega and walk.anchor.duration == 10.0 and walk.anchor.A1 == stable.A1
+    assert math.isfinite(p.growth_below) and p.stability == "unstable"
