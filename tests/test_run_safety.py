@@ -95,6 +95,8 @@ def test_corrupt_lines_cost_only_themselves(ref, tmp_path):
     n1 = sum('"kind": "eval"' in x for x in path.read_text().splitlines())
     assert n1 - n0 == 2                                             # exactly the two damaged ones recomputed
     assert branch_numbers(work) == branch_numbers(out) and totals(work) == totals(out)
+    problems = json.loads((work / "branch.json").read_text())["meta"]["journal_problems"]
+    assert len(problems) == 2 and any(f"line {k + 2}: not JSON" in m for m in problems), problems  # blank: no problem
 
 
 def test_resume_checks_the_fmu_and_the_rig_by_content(ref, tmp_path):
@@ -124,7 +126,7 @@ def test_a_run_with_nothing_to_report_fails_with_the_reason(hopf_fmu, tmp_path):
     r = cli("trace", "--rig", rig, "--out", tmp_path / "o")
     assert r.returncode == 3 and "no stable cycle" in r.stderr and "kick" in r.stderr
     meta = json.loads((tmp_path / "o" / "branch.json").read_text())["meta"]
-    assert meta["status"] == "failed" and "no stable cycle" in meta["error"]
+    assert meta["status"] == "failed" and meta["error"].startswith("TraceFailed: ") and "no stable cycle" in meta["error"]
     with pytest.raises(TraceFailed):
         run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o2", progress=lambda m: None)
 
@@ -209,7 +211,8 @@ def test_journal_lock_is_released_on_close(tmp_path):
 def test_a_finished_run_says_how_the_parameter_moved_and_why_each_trace_stopped(ref):
     _, out, _ = ref
     meta = json.loads((out / "branch.json").read_text())["meta"]
-    assert meta["status"] == "ok" and meta["error"] is None
+    assert meta["status"] == "ok" and meta["error"] is None and meta["journal_problems"] == []
+    assert (out / "bifurcation.png").stat().st_size > 10_000  # the branch's figure beside its files
     assert meta["parameter_path"] == "tunable: set between steps of one instance"
     # the small rig's sweep window is [-0.6, -0.45]: both traces stop when they leave it, and say so
     assert set(meta["stop_reasons"]) == {"down", "up"}
