@@ -197,7 +197,7 @@ class PlantFMU:
     def get(self, name: str) -> float | int | bool:
         v = self.variables[name]
         getter = {"Real": self._slave.getReal, "Integer": self._slave.getInteger,
-                  "Boolean": self._slave.getBoolean}[v.type]
+                  "Enumeration": self._slave.getInteger, "Boolean": self._slave.getBoolean}[v.type]
         return self._call(f"get({name})", getter, [v.valueReference])[0]
 
     def set_reals(self, vrs: list[int], values: list[float]) -> None:

@@ -404,3 +404,60 @@ def test_a_point_certified_at_its_root_names_its_corrector():
     walk = plant.seen[0]
     assert walk.anchor.omega == stable.omega and walk.anchor.duration == 10.0 and walk.anchor.A1 == stable.A1
     assert math.isfinite(p.growth_below) and p.stability == "unstable"
+
+
+def period(A1, u_psi, u_rate, omega=2.0, **kw):
+    base = dict(A1=A1, A0=0.0, omega=omega, peak=A1, u_rms=0.1, u_peak=0.2, u_psi=u_psi, u_rate=u_rate,
+                plant_rms=1.0, R_mean=A1, top=A1, records=[])
+    return SimpleNamespace(**{**base, **kw})
+
+
+def test_a_window_gives_the_control_error_and_its_standard_error_period_by_period():
+    """control_error = (kp u_psi + kd omega u_rate) / (kp^2 + (kd omega)^2) per period, then mean and s.e."""
+    from cbc_master.evaluation import _result
+    from cbc_master.measure import mean_sem
+
+    rig = SimpleNamespace(cfg=SimpleNamespace(kp=3.0, kd=0.5), record_names=[])
+    window = [period(0.5 + 0.01 * k, 0.1 * k, 0.05 * (-1) ** k) for k in range(6)]
+    delta = [(3.0 * p.u_psi + 0.5 * p.omega * p.u_rate) / (9.0 + (0.5 * p.omega) ** 2) for p in window]
+    verdict = SimpleNamespace(window=window, settled=True, A1=0.52, A0=0.0, omega=2.0, spread=0.01)
+    r = _result(rig, SimpleNamespace(periods=window), verdict)
+    assert r.control_error == pytest.approx(sum(delta) / 6)
+    assert r.control_error_sem == pytest.approx(mean_sem(delta)) and math.isfinite(r.control_error_sem)
+    assert r.A1_sem == pytest.approx(mean_sem([p.A1 for p in window]))
+
+
+def test_a_run_without_a_whole_period_gives_numbers_not_none():
+    from cbc_master.evaluation import _result
+
+    rig = SimpleNamespace(cfg=SimpleNamespace(kp=3.0, kd=0.5), record_names=["a"])
+    r = _result(rig, SimpleNamespace(periods=[]), None)
+    assert not r.settled and r.error == "no whole period measured" and r.periods == 0
+    for name in ("A1", "A0", "omega", "peak", "spread", "u_rms", "u_peak", "u_psi", "u_rate", "plant_rms"):
+        assert isinstance(getattr(r, name), float), name
+    assert (r.A1, r.u_rms, r.u_peak) == (0.0, 0.0, 0.0) and math.isnan(r.omega) and math.isnan(r.records["a"])
+
+
+def test_a_shape_matched_hold_reports_the_shape_it_ended_with(hopf_fmu):
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    ev = Evaluator(Rig(cfg, str(hopf_fmu), str(extract_cached(hopf_fmu))))
+    r = ev.evaluate(EvalRequest(-0.5, 0.5, 0.0, 1.0, harmonics=2))
+    assert r.settled and isinstance(r.shape, list) and len(r.shape) == 4 and all(map(math.isfinite, r.shape))
+    assert ev.evaluate(EvalRequest(-0.5, 0.5, 0.0, 1.0)).shape == []
+
+
+def test_an_enumeration_is_set_and_read_as_an_integer():
+    """FMI 2.0 (2.2.7): Enumeration variables go through fmi2SetInteger / fmi2GetInteger."""
+    from cbc_master.fmu import PlantFMU
+
+    calls = []
+    record = lambda kind: lambda refs, vals=None: calls.append((kind, refs, vals)) or [5]  # noqa: E731
+    p = PlantFMU.__new__(PlantFMU)
+    p._slave = SimpleNamespace(setInteger=record("setInt"), setReal=record("setReal"), setBoolean=record("setBool"),
+                               getInteger=record("getInt"), getReal=record("getReal"), getBoolean=record("getBool"))
+    p.time = 0.0
+    p.variables = {"mode": SimpleNamespace(type="Enumeration", valueReference=7, name="mode"),
+                   "n": SimpleNamespace(type="Integer", valueReference=8, name="n")}
+    p.set({"mode": 2.0, "n": 3.0})
+    assert p.get("mode") == 5
+    assert calls == [("setInt", [7], [2]), ("setInt", [8], [3]), ("getInt", [7], None)]
