@@ -345,21 +345,22 @@ def test_the_command_reference_has_a_section_and_every_option_of_each_command():
     assert text.count("### `cbc-master ") == len(sub.choices) == 4
 
 
-def test_a_failing_state_release_is_a_named_fmu_error(hopf_fmu, monkeypatch):
+@pytest.mark.parametrize("call, slave_function", [("free_state", "freeFMUstate"), ("set_reals", "setReal")])
+def test_a_failing_fmi_call_is_a_named_fmu_error(hopf_fmu, monkeypatch, call, slave_function):
     from fmpy.fmi1 import FMICallException
 
     from cbc_master.fmu import FMUStepError, PlantFMU
 
     with PlantFMU(hopf_fmu) as p:
         p.instantiate()
-        state = p.get_state()
+        args = (p.get_state(),) if call == "free_state" else ([0], [1.0])
 
-        def refuse(*args):
-            raise FMICallException("fmi2FreeFMUstate", 3)
+        def refuse(*a):
+            raise FMICallException(f"fmi2{slave_function}", 3)
 
-        monkeypatch.setattr(p._slave, "freeFMUstate", refuse)
-        with pytest.raises(FMUStepError, match=r"^freeFMUstate failed at t=0 s"):
-            p.free_state(state)
+        monkeypatch.setattr(p._slave, slave_function, refuse)
+        with pytest.raises(FMUStepError, match=rf"^{slave_function} failed at t=0 s"):
+            getattr(p, call)(*args)
 
 
 def test_the_parabola_root_is_the_one_nearest_the_linear_root_or_the_linear_root_itself():
