@@ -119,6 +119,7 @@ TESTS = [
     "tests/test_scheduling.py::test_chains_held_to_a_capacity_never_run_more_at_once",
     "tests/test_scheduling.py::test_a_prefetched_evaluation_is_the_one_evaluate_returns_counted_once",
     "tests/test_scheduling.py::test_prefetch_without_a_pool_does_nothing",
+    "tests/test_scheduling.py::test_sweep_chains_visit_every_grid_point_once_down_chains_first",
     "tests/test_scheduling.py::test_a_kick_is_a_cold_start_journaled_and_replayed_even_when_it_begins_a_chain",
 ]
 SURVIVOR_TESTS = "tests/test_mutation_survivors.py"  # tests written against the survivors of the first run

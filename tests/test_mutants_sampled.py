@@ -462,3 +462,36 @@ def test_an_enumeration_is_set_and_read_as_an_integer():
     p.set({"mode": 2.0, "n": 3.0})
     assert p.get("mode") == 5
     assert calls == [("setInt", [7], [2]), ("setInt", [8], [3]), ("getInt", [7], None)]
+
+
+def test_the_parameter_range_includes_both_ends():
+    from cbc_master.rig import Rig
+
+    rig = Rig.__new__(Rig)
+    rig.cfg = SimpleNamespace(parameter="mu", parameter_range=(-1.0, 0.5))
+    rig._check_range(-1.0)
+    rig._check_range(0.5)
+    with pytest.raises(ValueError, match=r"parameter mu=0.5000001 outside the rig range \[-1.0, 0.5\]"):
+        rig._check_range(0.5000001)
+
+
+def test_a_journal_makes_the_folders_it_is_in(tmp_path):
+    from cbc_master.journal import Journal
+
+    j = Journal(tmp_path / "a" / "b" / "journal.jsonl")
+    j.close()
+    assert (tmp_path / "a" / "b" / "journal.jsonl").parent.is_dir()
+
+
+def test_the_sweep_runs_one_chain_per_kick_on_each_side():
+    from cbc_master.continuation import open_loop_sweep
+
+    seen = []
+
+    def run_chains(fn, arglist, cost=None, capacity=None):
+        seen.extend(a[0] for a in arglist)
+        return [([], [], None, [])] * len(arglist)
+
+    svc = SimpleNamespace(cfg=SimpleNamespace(openloop=SimpleNamespace(gate=None)), run_chains=run_chains)
+    open_loop_sweep(svc, 1.5, 0.1, 1.0, 2.0, 0.01, kicks=(1.2, 1.8))
+    assert [(round(c.kick_at, 9), c.direction) for c in seen] == [(1.5, -1), (1.2, -1), (1.5, 1), (1.8, 1)]
