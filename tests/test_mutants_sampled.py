@@ -495,3 +495,31 @@ def test_the_sweep_runs_one_chain_per_kick_on_each_side():
     svc = SimpleNamespace(cfg=SimpleNamespace(openloop=SimpleNamespace(gate=None)), run_chains=run_chains)
     open_loop_sweep(svc, 1.5, 0.1, 1.0, 2.0, 0.01, kicks=(1.2, 1.8))
     assert [(round(c.kick_at, 9), c.direction) for c in seen] == [(1.5, -1), (1.2, -1), (1.5, 1), (1.8, 1)]
+
+
+def test_a_step_of_another_length_counts_its_own_simulated_time(hopf_fmu):
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    rig = Rig(cfg, str(hopf_fmu), str(extract_cached(hopf_fmu)))
+    rig.cold_start(-0.5)
+    rig.step(0.0)
+    rig.step(0.0, dt=0.3 * cfg.dt)
+    rig.step(0.0, dt=0.2 * cfg.dt)
+    assert rig.steps == 1 and rig.sim_time == pytest.approx(1.5 * cfg.dt)
+    rig.close()
+
+
+def test_a_release_ends_once_the_motion_has_left_the_held_orbit_by_the_stated_fraction(hopf_fmu):
+    import hopf_reference
+
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    ev = Evaluator(Rig(cfg, str(hopf_fmu), str(extract_cached(hopf_fmu))))
+    A_u = hopf_reference.cycles(-0.5)[0][0]
+    full = ev.evaluate(EvalRequest(-0.5, 1.01 * A_u, 0.0, 1.0, release=12))
+    short = ev.evaluate(EvalRequest(-0.5, 1.01 * A_u, 0.0, 1.0, release=12, release_until=0.05))
+    assert len(full.release_amplitudes) >= 10
+    n = len(short.release_amplitudes)
+    assert short.release_amplitudes == pytest.approx(full.release_amplitudes[:n])  # the same motion, cut short
+    # cut at the first period that left the held orbit by more than 5 % (held just off the unstable
+    # orbit, the motion takes a few periods for that)
+    first_out = next(k for k, a in enumerate(full.release_amplitudes) if abs(a - short.A1) > 0.05 * short.A1)
+    assert first_out >= 2 and n == first_out + 1
