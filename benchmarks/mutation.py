@@ -26,11 +26,15 @@ What it does, in a clone of the committed state (never in the working tree):
    with timeouts, "no tests" (mutants in code that no selected test reaches in-process) and
    survivors listed separately, per file, before and after excluding the reporting modules.
 
-Known hang: mutmut forks each mutant's test process from a parent that has run the tests once, so
-a test using a worker pool (workers=2) may meet the parent's pool in the child and wait for ever;
-mutmut's limit is on CPU seconds, which a waiting process does not use. Seen for two mutants of
-EvaluationService.evaluate (session 5); kill such a child by hand: it then counts as killed, which it
-is not, so leave it out of the ratio (or stop the run there, as that session did).
+Known hang: mutmut forks each mutant's test process from a parent that has run the tests once (and
+still holds a worker pool and its threads), and a forked child that needs the FMU path may hang at
+once, before any test: 20 of a sample of 200 (session 6; every one in evaluation, fmu, measure,
+rig, journal, service), with 0 s of CPU. mutmut's limit is on CPU seconds, so it would wait for
+ever; killed, mutmut records it as 'segfault', i.e. killed, which it is not. So this script kills a
+test process that has used under a CPU second after 45 s and started nothing, re-tests each such
+mutant in a fresh pytest process (no fork; MUTANT_UNDER_TEST set before Python starts, so worker
+processes run the mutant too) on the tests mutmut maps to its function, and reports that verdict
+(--keep keeps the earlier ones, in mutation-hung.json of the clone). Of the 20: 7 killed, 13 survived.
 
 Careful with --keep after editing tests: mutmut 3.10 then forgets the results of every mutant the
 changed tests reach, killed ones included, so a kept sample must be re-tested whole.
@@ -239,6 +243,52 @@ def generate_only(clone: Path) -> None:
                    cwd=clone, env=env_for(clone), capture_output=True, text=True)
 
 
+HUNG_FILE = "mutation-hung.json"   # mutants whose forked test process hung, and their fresh-process verdict
+
+
+def kill_hung_children(run: subprocess.Popen, idle_after: float = 45.0) -> list[str]:
+    """While mutmut runs: kill each forked test process ("mutmut: NAME") that has used less than a
+    CPU second after `idle_after` s and started nothing (the fork + worker-pool hang: such a child
+    never runs a test, mutmut would wait for ever, and counts a killed one as 'segfault', i.e. killed).
+    Returns the names killed, for :func:`retest_in_fresh_processes`."""
+    hung: list[str] = []
+    while run.poll() is None:
+        ps = subprocess.run(["ps", "-eo", "pid=,ppid=,etimes=,times=,args="], capture_output=True, text=True).stdout
+        rows = [line.split(None, 4) for line in ps.splitlines() if len(line.split(None, 4)) == 5]
+        parents = {r[1] for r in rows}
+        for pid, _, elapsed, cpu, cmd in rows:
+            if cmd.startswith("mutmut: ") and int(elapsed) > idle_after and int(cpu) < 1 and pid not in parents:
+                hung.append(cmd.split()[1])
+                subprocess.run(["kill", "-9", pid])
+        time.sleep(10)
+    return hung
+
+
+def retest_in_fresh_processes(clone: Path, names: list[str]) -> dict[str, str]:
+    """Each mutant in a fresh pytest process (no fork), on the tests mutmut maps to its function
+    (fastest first, -x): 'killed' if one fails, 'survived' if all pass, 'no tests' if none reach it."""
+    import tomllib
+
+    cfg = tomllib.loads((clone / "pyproject.toml").read_text())["tool"]["mutmut"]
+    stats = json.loads((clone / "mutants" / "mutmut-stats.json").read_text())
+    verdicts = {}
+    for name in names:
+        tests = sorted(stats["tests_by_mangled_function_name"].get(name.rsplit("__mutmut_", 1)[0], []),
+                       key=lambda t: stats["duration_by_test"].get(t, 0.0))
+        if not tests:
+            verdicts[name] = "no tests"
+            continue
+        env = dict(env_for(clone), MUTANT_UNDER_TEST=name)
+        try:
+            r = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", *cfg["pytest_add_cli_args"], *tests],
+                               cwd=clone / "mutants", env=env, capture_output=True, text=True, timeout=900)
+            verdicts[name] = "killed" if r.returncode else "survived"
+        except subprocess.TimeoutExpired:
+            verdicts[name] = "timeout"
+        print(f"  fresh process: {verdicts[name]:8s} {name}", flush=True)
+    return verdicts
+
+
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """95 % Wilson score interval of a proportion k/n (good also near 0 and 1, unlike the normal one)."""
     if n == 0:
@@ -294,10 +344,17 @@ def main(argv: list[str] | None = None) -> int:
             sample_file.write_text(json.dumps({"seed": args.seed, "population": len(population),
                                                "sample": names}, indent=1))
             print(f"sample: {len(names)} of {len(population)} mutants, seed {args.seed} ({sample_file})")
-        subprocess.run([sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children),
-                        *names], cwd=clone, env=env_for(clone))
-        print(f"\nmutmut run: {time.perf_counter() - t0:.0f} s wall")
+        run = subprocess.Popen([sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children),
+                                *names], cwd=clone, env=env_for(clone))
+        hung = kill_hung_children(run)
+        print(f"\nmutmut run: {time.perf_counter() - t0:.0f} s wall; {len(hung)} forked test processes hung "
+              "and were killed: re-testing them in fresh processes")
+        verdicts = retest_in_fresh_processes(clone, hung)
+        earlier = json.loads((clone / HUNG_FILE).read_text()) if args.keep and (clone / HUNG_FILE).exists() else {}
+        (clone / HUNG_FILE).write_text(json.dumps({**earlier, **verdicts}, indent=1))
     res = results(clone)
+    if (clone / HUNG_FILE).exists():  # mutmut says 'segfault' (killed) for these: the fresh process decides
+        res.update({n: v for n, v in json.loads((clone / HUNG_FILE).read_text()).items() if n in res})
     if args.sample:
         drawn = json.loads(sample_file.read_text())
         res = {n: res.get(n, "not checked") for n in drawn["sample"]}
