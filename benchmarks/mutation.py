@@ -79,6 +79,7 @@ import shutil
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -267,8 +268,6 @@ def kill_hung_children(run: subprocess.Popen, idle_after: float = 45.0) -> list[
 def retest_in_fresh_processes(clone: Path, names: list[str]) -> dict[str, str]:
     """Each mutant in a fresh pytest process (no fork), on the tests mutmut maps to its function
     (fastest first, -x): 'killed' if one fails, 'survived' if all pass, 'no tests' if none reach it."""
-    import tomllib
-
     cfg = tomllib.loads((clone / "pyproject.toml").read_text())["tool"]["mutmut"]
     stats = json.loads((clone / "mutants" / "mutmut-stats.json").read_text())
     verdicts = {}

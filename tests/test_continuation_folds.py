@@ -80,10 +80,8 @@ def test_the_ascent_turns_at_the_fold_once_places_its_tip_and_stops_past_it(asce
 
 def test_every_point_away_from_the_fold_has_the_branchs_stability(ascent, descent):
     pts = ascent[1] + descent[1]
-    for p in pts:
-        if abs(p.parameter - FOLD_MU) > 0.01 * abs(FOLD_MU):
-            assert p.stability == ("unstable" if p.A1 < FOLD_A else "stable"), (p.parameter, p.A1)
-        elif p.stability != "undetermined":
+    for p in pts:  # undetermined only within 1 % of the fold parameter; never the wrong label
+        if abs(p.parameter - FOLD_MU) > 0.01 * abs(FOLD_MU) or p.stability != "undetermined":
             assert p.stability == ("unstable" if p.A1 < FOLD_A else "stable"), (p.parameter, p.A1)
 
 

@@ -156,23 +156,6 @@ def test_a_workers_evaluation_is_the_local_one(hopf_fmu):
 
 
 # ---- other survivors of the sample -------------------------------------------------------------
-def test_a_failing_state_serialisation_is_a_named_fmu_error(hopf_fmu, monkeypatch):
-    from fmpy.fmi1 import FMICallException
-
-    from cbc_master.fmu import FMUStepError, PlantFMU
-
-    with PlantFMU(hopf_fmu) as p:
-        p.instantiate()
-        state = p.get_state()
-
-        def refuse(*args):
-            raise FMICallException("fmi2SerializeFMUstate", 3)
-
-        monkeypatch.setattr(p._slave, "serializeFMUstate", refuse)
-        with pytest.raises(FMUStepError, match=r"^serializeFMUstate failed at t=0 s"):
-            p.serialize_state(state)
-
-
 def test_the_cli_corrector_option_keeps_the_rig_files_corrector_settings(monkeypatch, tmp_path, hopf_fmu):
     """`trace --corrector NAME` changes the corrector, not its settings from the rig file."""
     from cbc_master import cli, run
@@ -345,7 +328,8 @@ def test_the_command_reference_has_a_section_and_every_option_of_each_command():
     assert text.count("### `cbc-master ") == len(sub.choices) == 4
 
 
-@pytest.mark.parametrize("call, slave_function", [("free_state", "freeFMUstate"), ("set_reals", "setReal")])
+@pytest.mark.parametrize("call, slave_function", [("serialize_state", "serializeFMUstate"),
+                                                  ("free_state", "freeFMUstate"), ("set_reals", "setReal")])
 def test_a_failing_fmi_call_is_a_named_fmu_error(hopf_fmu, monkeypatch, call, slave_function):
     from fmpy.fmi1 import FMICallException
 
@@ -353,7 +337,7 @@ def test_a_failing_fmi_call_is_a_named_fmu_error(hopf_fmu, monkeypatch, call, sl
 
     with PlantFMU(hopf_fmu) as p:
         p.instantiate()
-        args = (p.get_state(),) if call == "free_state" else ([0], [1.0])
+        args = ([0], [1.0]) if call == "set_reals" else (p.get_state(),)
 
         def refuse(*a):
             raise FMICallException(f"fmi2{slave_function}", 3)

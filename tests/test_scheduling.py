@@ -170,7 +170,7 @@ def test_a_kick_is_a_cold_start_journaled_and_replayed_even_when_it_begins_a_cha
 
 
 def test_sweep_chains_visit_every_grid_point_once_down_chains_first():
-    from cbc_master.continuation import sweep_chains
+    from cbc_master.continuation import SweepChain, sweep_chains
 
     start, step, lo, hi = 1.5, 0.02, 0.9, 2.4
     chains = sweep_chains(start, step, lo, hi, kicks=(1.3, 1.7, 2.1, 1.1049))
@@ -184,4 +184,4 @@ def test_sweep_chains_visit_every_grid_point_once_down_chains_first():
             p += c.direction * step
     grid = [round(lo + k * step, 9) for k in range(round((hi - lo) / step) + 1)]
     assert sorted(visited) == grid  # each once: no chain runs into the next one's kick
-    assert sweep_chains(start, step, lo, hi) == [type(chains[0])(start, -1, lo), type(chains[0])(start, +1, hi, False)]
+    assert sweep_chains(start, step, lo, hi) == [SweepChain(start, -1, lo), SweepChain(start, +1, hi, False)]
