@@ -298,6 +298,21 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (centre - half, centre + half)
 
 
+MUTMUT = "3.10.0"  # the version this script's calls and its reading of the results are written for
+
+
+def check_mutmut_version(ap: argparse.ArgumentParser) -> None:
+    """Older mutmut 3 releases read another config section and find nothing to mutate (a traceback
+    deep in mutmut), so refuse up front and say what to install."""
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        have = version("mutmut")
+    except PackageNotFoundError:
+        ap.error(f"mutmut is not installed: pip install 'mutmut=={MUTMUT}'")
+    if have != MUTMUT:
+        ap.error(f"mutmut {have} is installed, this script needs {MUTMUT}: pip install 'mutmut=={MUTMUT}'")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("mutants", nargs="*",
@@ -323,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     sample_file = clone / "mutation-sample.json"
     if args.sample is not None and args.sample < 1:
         ap.error(f"--sample must be a positive number of mutants, got {args.sample}")
+    if not args.report_only:
+        check_mutmut_version(ap)
 
     if not args.report_only:
         setup_clone(clone, args.source, args.keep, args.include_reporting, not args.without_survivor_tests,
