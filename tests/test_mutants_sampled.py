@@ -507,3 +507,113 @@ def test_a_release_ends_once_the_motion_has_left_the_held_orbit_by_the_stated_fr
     # orbit, the motion takes a few periods for that)
     first_out = next(k for k, a in enumerate(full.release_amplitudes) if abs(a - short.A1) > 0.05 * short.A1)
     assert first_out >= 2 and n == first_out + 1
+
+
+# ---- survivors of the seed-5 sample (session 7) ------------------------------------------------
+class ScriptedRig:
+    """A rig whose measurements follow a script, whatever the torque: what the evaluator commands
+    from given measurements can be read off exactly. Records cold starts and torques."""
+
+    def __init__(self, cfg, states):
+        self.cfg, self.states, self.k = cfg, list(states), 0
+        self.fmu = SimpleNamespace(time=0.0)
+        self.torques, self.starts = [], []
+
+    def measure(self):
+        return self.states[min(self.k, len(self.states) - 1)]
+
+    def step(self, u):
+        self.torques.append(u)
+        self.k += 1
+        self.fmu.time += self.cfg.dt
+
+    def cold_start(self, parameter, values):
+        self.starts.append((parameter, dict(values)))
+
+
+def test_a_drive_from_rest_is_pd_control_towards_a_target_running_with_time():
+    """Until the plant moves (1 % of the amplitude), the target's phase runs with time,
+    phi = -omega t, and the torque is kp (A cos phi - x) + kd (omega A sin phi - v): the derivative
+    term damps the measured rate (a sign error there pumps energy in instead)."""
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    d = SimpleNamespace(amplitude=2.0, omega=5.0, duration=4 * cfg.dt)
+    states = [(0.0, 0.0), (1e-3, 0.05), (-2e-3, -0.08), (4e-3, 0.02)]  # all below 1 % of the amplitude
+    rig = ScriptedRig(cfg, states)
+    ev = Evaluator.__new__(Evaluator)
+    ev.rig = rig
+    ev._drive(d)
+    assert len(rig.torques) == 4
+    for k, ((x, v), u) in enumerate(zip(states, rig.torques)):
+        phi = -d.omega * k * cfg.dt
+        expect = cfg.kp * (d.amplitude * math.cos(phi) - x) + cfg.kd * (d.omega * d.amplitude * math.sin(phi) - v)
+        assert u == pytest.approx(expect, rel=1e-12, abs=1e-12), k
+
+
+def test_a_restart_near_an_orbit_of_zero_amplitude_kicks_instead_of_starting_at_rest():
+    """An orbit of amplitude 0 is the equilibrium: its on-orbit start values are the rest state, from
+    which an autonomous plant never leaves; only a positive amplitude starts on the orbit."""
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    assert cfg.on_orbit_start.rate or cfg.on_orbit_start.angle
+    for A1, kicked in ((0.0, True), (0.3, False)):
+        rig = ScriptedRig(cfg, [(0.0, 0.0)])
+        ev = Evaluator.__new__(Evaluator)
+        ev.rig, ev.restarts = rig, 0
+        ev._restart_near(0.1, A1, 0.0, 6.0)
+        (_, values), = rig.starts[:1]
+        assert (values == {**cfg.kick.start}) == kicked, values
+        assert ev.restarts == 1
+
+
+def _pts(coords):
+    return [SimpleNamespace(parameter=p, A1_target=a, A0=0.0, omega=6.0) for p, a in coords]
+
+
+def test_a_three_point_prediction_is_computed_without_a_zero_division():
+    """The secant of the last two points is the tangent of a two-point step; with three the parabola's
+    tangent replaces it, and neither divides by a zero length (no numpy warning)."""
+    import warnings
+    from cbc_master.continuation import _line_problem
+
+    hist = _pts([(1.0, 0.1), (1.1, 0.2), (1.15, 0.3)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        prob = _line_problem(hist, 1.0, 0.1, 0.1, None, 0, 0.1)
+    assert all(math.isfinite(v) for v in (prob.parameter, prob.A1, *prob.direction))
+
+
+def test_a_step_is_cut_where_the_tangent_would_turn_by_more_than_035_rad_over_it():
+    """The cut is on the turn over the step, curvature x length (not curvature / length): a step of
+    half length on a branch whose tangent would turn by 0.3 rad over a whole step is not cut."""
+    from cbc_master.continuation import _line_problem
+
+    # points on a circle of radius 1/kappa in scaled coordinates (sp = sA = 1), equal arcs of 0.1
+    kappa = 0.3
+    th = [0.0, 0.1 * kappa, 0.2 * kappa]
+    hist = _pts([(math.sin(t) / kappa, (1 - math.cos(t)) / kappa) for t in th])
+    last = (hist[-1].parameter, hist[-1].A1_target)
+    for ds, cut in ((0.5, False), (1.0, False), (2.0, True)):
+        prob = _line_problem(hist, ds, 1.0, 1.0, None, 0, 0.1)
+        step = math.hypot(prob.parameter - last[0], prob.A1 - last[1])
+        assert (step < 0.97 * ds) == cut, (ds, step)
+        if cut:
+            assert step == pytest.approx(0.35 / kappa, rel=0.05)
+
+
+def test_the_noise_study_command_says_how_long_it_took_and_where_its_table_is(monkeypatch, tmp_path, capsys):
+    """The study itself is minutes (tests/test_noisy_rig.py runs it); here its command's contract: the
+    options reach the study unchanged, and the last line names the wall time and the table's path."""
+    import cbc_master.noise_study
+    from cbc_master.cli import main
+
+    seen = {}
+
+    def study(rig, out, **kw):
+        seen.update(rig=rig, out=out, **kw)
+        return {"wall_time": 12.4}
+
+    monkeypatch.setattr(cbc_master.noise_study, "noise_study", study)
+    assert main(["noise-study", "--rig", str(TYRE_RIG), "--out", str(tmp_path), "--levels", "0.5", "2",
+                 "--workers", "1"]) == 0
+    assert seen == dict(rig=str(TYRE_RIG), out=str(tmp_path), reference=None, levels=[0.5, 2.0], quick=False,
+                        workers=1, resume=False, overwrite=False)
+    assert capsys.readouterr().out.strip().splitlines()[-1] == f"noise study done in 12 s; table: {tmp_path}/noise_study.md"
