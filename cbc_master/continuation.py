@@ -194,13 +194,13 @@ class Certificate:
 
 
 def certify(service: EvaluationService, parameter: float, A1: float, A0: float, omega: float,
-            anchor: Anchor | None, release_periods: float, keep_series: bool = False,
+            anchor: Anchor | None, keep_series: bool = False,
             harmonics: int = 0) -> Certificate:
-    """Evaluate the accepted point and release the plant from both sides of it (one batch)."""
+    """Evaluate the accepted point and release the plant from both sides of it for the rig's
+    certificate_periods (one batch)."""
     c = service.cfg.continuation
     delta = max(c.certificate_delta * A1, c.certificate_delta_min)
-    release_periods = c.certificate_periods
-    reqs = [EvalRequest(parameter, a, A0, omega, anchor=anchor, release=release_periods, keep_series=k,
+    reqs = [EvalRequest(parameter, a, A0, omega, anchor=anchor, release=c.certificate_periods, keep_series=k,
                         harmonics=harmonics)
             for a, k in ((A1, keep_series), (max(A1 - delta, 0.0), False), (A1 + delta, False))]
     main, below, above = service.evaluate(reqs)
@@ -368,14 +368,14 @@ def bracket_point(service: EvaluationService, prob: Problem, sol, history: list[
 
 
 def _accept(service: EvaluationService, prob: Problem, sol, history: list[PointRecord], corrector: Corrector,
-            anchor: Anchor | None, release_periods: float, c0: Cost, note: str,
+            anchor: Anchor | None, c0: Cost, note: str,
             stiff_side: int = 0) -> tuple[PointRecord, int | None]:
     """A solution becomes a point: from its bracket when it has one, else certified by three
     evaluations at the root (the accepted point's own and releases just below and above it)."""
     if sol.bracket is not None:
         return bracket_point(service, prob, sol, history, corrector.name, c0, note, stiff_side)
     p_new, A1t = prob.at(sol.value)
-    cert = certify(service, p_new, A1t, prob.A0, prob.omega, anchor, release_periods, harmonics=corrector.harmonics)
+    cert = certify(service, p_new, A1t, prob.A0, prob.omega, anchor, harmonics=corrector.harmonics)
     return _point(cert, corrector.name, p_new, A1t, service.cost - c0, note), None
 
 
@@ -387,16 +387,16 @@ def certificate_offset(service: EvaluationService, A1: float) -> float:
 
 
 def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
-                          anchor_time: float, corrector: Corrector | None = None, release_periods: float = 6.0,
-                          A1_floor: float = 1e-3, progress: Progress = _quiet) -> PointRecord | None:
+                          anchor_time: float, corrector: Corrector | None = None, A1_floor: float = 1e-3,
+                          progress: Progress = _quiet) -> PointRecord | None:
     """The unstable orbit below the stable one (None if there is none): :func:`branch_entry`'s point."""
-    return branch_entry(service, stable, walk_step, half_width, anchor_time, corrector, release_periods, A1_floor,
+    return branch_entry(service, stable, walk_step, half_width, anchor_time, corrector, A1_floor,
                         progress)[0]
 
 
 def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
-                 anchor_time: float, corrector: Corrector | None = None, release_periods: float = 6.0,
-                 A1_floor: float = 1e-3, progress: Progress = _quiet) -> tuple[PointRecord | None, str]:
+                 anchor_time: float, corrector: Corrector | None = None, A1_floor: float = 1e-3,
+                 progress: Progress = _quiet) -> tuple[PointRecord | None, str]:
     """At the stable orbit's parameter, lower the target amplitude until Phi changes sign, then
     solve for the unstable orbit's target amplitude (seed Sect. 4.1). For the bracket corrector the
     walk's steps grow by half each time (the unstable orbit may lie far below the stable one), the
@@ -448,7 +448,7 @@ def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: flo
     if sol is None:
         return None, (f"Phi changed sign between A1_target={lo_A:.4g} and {hi_A:.4g}, but the {corrector.name} "
                       "corrector found no root there it accepts")
-    return _accept(service, prob, sol, [], corrector, anchor, release_periods, c0,
+    return _accept(service, prob, sol, [], corrector, anchor, c0,
                    "branch start from the stable orbit")[0], ""
 
 
@@ -518,14 +518,14 @@ def _fold_tip(service: EvaluationService, a: PointRecord, b: PointRecord, anchor
     if sol is None:
         progress("fold tip: no root between the two points where the parameter turned")
         return None
-    tip, _ = _accept(service, prob, sol, [a], corrector, anchor, 0.0, c0, "fold tip, " + sol.note)
+    tip, _ = _accept(service, prob, sol, [a], corrector, anchor, c0, "fold tip, " + sol.note)
     progress(f"fold tip: {service.cfg.parameter}={tip.parameter:.5g} A1={tip.A1:.5g} ({tip.evaluations} evaluations)")
     return tip
 
 
 def trace(service: EvaluationService, start: list[PointRecord], direction: int, A1_step: float, A1_min: float,
           A1_max: float, half_width: float, anchor_time: float, corrector: Corrector | None = None,
-          release_periods: float = 6.0, max_points: int = 60, on_point: Callable[[PointRecord], None] | None = None,
+          max_points: int = 60, on_point: Callable[[PointRecord], None] | None = None,
           progress: Progress = _quiet, arclength: bool = True,
           parameter_window: tuple[float, float] | None = None,
           points_after_fold: int = 10**9) -> tuple[list[PointRecord], str]:
@@ -597,7 +597,7 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
         if sol is None:
             reason = f"no root near {service.cfg.parameter}={p_pred:.5g}, A1_target={A_pred:.5g}"
             break
-        pt, stiff = _accept(service, prob, sol, pts, corrector, anchor, release_periods, c0, sol.note, stiff or 0)
+        pt, stiff = _accept(service, prob, sol, pts, corrector, anchor, c0, sol.note, stiff or 0)
         progress(f"CBC point {service.cfg.parameter}={pt.parameter:.5g} A1_target={pt.A1_target:.5g} A1={pt.A1:.5g} "
                  f"{pt.stability} (exponent {pt.exponent:+.3g} 1/s; {pt.evaluations} evaluations, "
                  f"{pt.sim_time:.0f} s simulated)"
