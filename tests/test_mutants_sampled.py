@@ -389,6 +389,8 @@ def test_a_point_certified_at_its_root_names_its_corrector():
     walk = plant.seen[0]
     assert walk.anchor.omega == stable.omega and walk.anchor.duration == 10.0 and walk.anchor.A1 == stable.A1
     assert math.isfinite(p.growth_below) and p.stability == "unstable"
+    # its cost is the service's, counted from the walk's start: evaluations, simulated and wall seconds
+    assert p.evaluations == len(plant.seen) and p.sim_time > 0 and math.isfinite(p.wall_time) and p.wall_time >= 0
 
 
 def period(A1, u_psi, u_rate, omega=2.0, **kw):
@@ -617,3 +619,87 @@ def test_the_noise_study_command_says_how_long_it_took_and_where_its_table_is(mo
     assert seen == dict(rig=str(TYRE_RIG), out=str(tmp_path), reference=None, levels=[0.5, 2.0], quick=False,
                         workers=1, resume=False, overwrite=False)
     assert capsys.readouterr().out.strip().splitlines()[-1] == f"noise study done in 12 s; table: {tmp_path}/noise_study.md"
+
+
+def test_the_regression_correctors_control_zero_problem_is_the_controls_radial_error():
+    """zero_problem = "control" (noisy rigs): Phi is the radial error the control's first harmonic
+    says the target has, with its standard error; "amplitude" is target minus the mean radius."""
+    from cbc_master.correctors import RegressionCorrector
+
+    r = SimpleNamespace(control_error=0.0123, control_error_sem=0.0004, R_mean=0.3, R_sem=0.002, A1=0.31, A1_sem=0.003)
+    ctl = RegressionCorrector(zero_problem="control")
+    assert ctl.phi(0.5, r) == 0.0123 and ctl.sem(r) == 0.0004
+    amp = RegressionCorrector(zero_problem="amplitude")
+    assert amp.phi(0.5, r) == pytest.approx(0.2) and amp.sem(r) == 0.002
+
+
+def test_the_regression_fits_only_nodes_within_three_half_widths_of_the_bracket():
+    """After a wide bracket was narrowed, the nodes of the wide one lie far off the root; on a bending
+    Phi a line through them would move the root, so the fit keeps the nodes within 3 x the final
+    bracket's half-width: here the narrow pair alone, so the fit is its chord."""
+    from dataclasses import replace as dreplace
+
+    from test_mutants_correctors import ROOT_P, LinearService, prob
+
+    from cbc_master.correctors import BracketCorrector, RegressionCorrector
+
+    class Bent(LinearService):
+        def f(self, p):
+            d = p - ROOT_P
+            return 0.5 * d + 8.0 * d**3
+
+    pr = dreplace(prob(1.0, 0.5), offset=0.03125)
+    svc = Bent()
+    chord = BracketCorrector(harmonics=6).solve(svc, pr)
+    (xa, _), (xb, _), _ = chord.bracket
+    h = 0.5 * (xb - xa)
+    xs = [r.parameter for r in svc.seen]
+    assert len(xs) == 5 and sum(abs(x - chord.value) <= 3 * h for x in xs) == 2  # the rest lie farther off
+    assert any(3 * h < abs(x - chord.value) <= 9 * h for x in xs)  # one within 3 x a wider half-width
+    sol = RegressionCorrector(harmonics=6).solve(Bent(), pr)
+    assert sol.note.startswith("regression over 2 nodes (5 evaluations)"), sol.note
+    assert sol.value == pytest.approx(chord.value, abs=1e-9)
+
+
+def test_the_bracket_offset_on_a_line_uses_the_last_two_points_of_the_history():
+    """delta |t_p| / |t| / s_A of the tangent through the last two points (scaled), whatever came before."""
+    from cbc_master.continuation import _geometric_offset
+
+    hist = _pts([(0.0, 0.0), (1.0, 0.1), (1.3, 0.5)])
+    tp, tA = (1.3 - 1.0) / 0.03, (0.5 - 0.1) / 0.02
+    assert _geometric_offset(hist, 0.03, 0.02, 0.004) == pytest.approx(0.004 * abs(tp) / math.hypot(tp, tA) / 0.02)
+
+
+def test_a_line_root_found_on_a_widened_mesh_is_refined_about_it_and_kept_on_the_line():
+    """A mesh corrector on a pseudo-arclength line whose root lies beyond its first mesh widens it,
+    then solves again on a mesh of the first width around the coarse root; the refined value is
+    measured from that root along the line, so the answer is the root itself (Phi not a cubic, so the
+    coarse fit alone would miss it)."""
+    from test_correctors_fake import A_STAR, P_STAR, FakeService
+
+    from cbc_master.correctors import Problem, make_corrector
+
+    class Sinh(FakeService):
+        def phi(self, p, a):
+            return math.sinh(4.0 * (p - P_STAR + (a - A_STAR)))
+
+    line = Problem("line", P_STAR - 0.12, A_STAR, 0.05, 0.0, 6.0, None, (-1.0, 1.0), direction=(1.0, 0.0))
+    sol = make_corrector("harmonic").solve(Sinh(), line)
+    assert sol is not None
+    assert line.at(sol.value)[0] == pytest.approx(P_STAR, abs=1e-6)
+
+
+def test_the_default_rig_falls_back_to_the_checkout_path_when_shimmy_fmu_cannot_be_looked_up(monkeypatch):
+    """find_spec raises for a broken or half-installed package (ValueError, ImportError): then, as when
+    shimmy_fmu is not installed, the checkout's relative path, not a traceback."""
+    import importlib.util
+
+    from cbc_master.cli import default_rig
+
+    for exc in (ValueError("shimmy_fmu.__spec__ is None"), ImportError("broken")):
+        def find_spec(name, package=None, _exc=exc):
+            raise _exc
+        monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+        assert default_rig() == "fmu_src/tyre_caster.rig.toml"
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, package=None: None)
+    assert default_rig() == "fmu_src/tyre_caster.rig.toml"
