@@ -230,3 +230,14 @@ def test_no_branch_entry_says_whether_phi_kept_its_sign_or_the_corrector_refused
     assert pt is None and why.startswith("Phi changed sign between") and "bracket corrector found no root" in why
     lo, hi = map(float, re.search(r"A1_target=(\S+) and (\S+),", why).groups())
     assert lo < branch_A(MU0, -1) < hi
+
+
+def test_each_point_is_reported_once_in_the_progress_with_its_cost_and_no_note_without_a_fallback(descent):
+    """One progress line per accepted point: parameter, target, A1, label, exponent, evaluations and
+    simulated seconds; the corrector's note only where it fell back (the exception worth reading)."""
+    _, pts, _, _, messages = descent
+    lines = [m for m in messages if m.startswith("CBC point ")]
+    assert len(lines) == len(pts)
+    for m, p in zip(lines, pts):
+        assert m.startswith(f"CBC point mu={p.parameter:.5g} A1_target={p.A1_target:.5g} A1={p.A1:.5g} {p.stability}")
+        assert m.endswith(f"{p.evaluations} evaluations, {p.sim_time:.0f} s simulated)"), m
