@@ -460,8 +460,12 @@ def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, a
     With three points the prediction follows the parabola through them in arclength (a secant of
     two otherwise), and the step is cut so that the tangent turns by at most 0.35 rad: the branch
     bends sharply into a fold, where a straight step overshoots its tip. The bracket half-width
-    `offset` (in units of the line) is kept within [0.05, 1] x the step (a wider bracket would
-    interpolate the root over a nonlinear Phi; stiff orbits get releases of their own)."""
+    `offset` (in units of the line) is kept within [0.025, 1] x the step (a wider bracket would
+    interpolate the root over a nonlinear Phi; stiff orbits get releases of their own). The lower
+    bound binds near a Hopf point, where A1 is small next to the step: there the chord's error grows
+    as (half-width / A1)^2 (tyre, 0.05 x the step: A1 4.8 % low at A1 = 0.35 deg; 0.025: 1.9 %,
+    against benchmarks/branch_reference.py), and the certificate's own smallest offset
+    (certificate_delta_min) takes over below it."""
     q = [np.array([p.parameter / sp, p.A1_target / sA]) for p in history[-3:]]
     b = q[-1]
     t = q[-1] - q[-2]
@@ -486,7 +490,7 @@ def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, a
     else:
         pred = b + ds * t
     tp, tA = float(t[0]), float(t[1])
-    h = min(max(offset, 0.05 * ds), 1.0 * ds)
+    h = min(max(offset, 0.025 * ds), 1.0 * ds)
     last = history[-1]
     reach = max(2.0 * ds, 1.5 * h)
     return Problem("line", float(pred[0]) * sp, float(pred[1]) * sA, 0.5 * ds, last.A0, last.omega, anchor,
