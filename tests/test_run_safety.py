@@ -217,3 +217,15 @@ def test_a_finished_run_says_how_the_parameter_moved_and_why_each_trace_stopped(
     # the small rig's sweep window is [-0.6, -0.45]: both traces stop when they leave it, and say so
     assert set(meta["stop_reasons"]) == {"down", "up"}
     assert all(why.startswith("mu left [-0.6, -0.45]") for why in meta["stop_reasons"].values())
+
+
+def test_a_finished_runs_files_name_its_parameter_rig_and_plant(ref, hopf_fmu):
+    """branch.json's meta and the journal's meta line say which parameter, rig file and FMU made them
+    (the journal's FMU path is the one given, beside its GUID and hash)."""
+    rig, out, _ = ref
+    cfg = RigConfig.from_toml(rig)
+    meta = json.loads((out / "branch.json").read_text())["meta"]
+    assert meta["status"] == "ok" and meta["parameter"] == cfg.parameter == "mu"
+    assert meta["rig"] == cfg.source and meta["fmu"] == str(hopf_fmu)
+    first = json.loads((out / "journal.jsonl").read_text().splitlines()[0])
+    assert first["kind"] == "meta" and first["fmu_path"] == str(hopf_fmu)
