@@ -38,8 +38,11 @@ def ref(hopf_fmu, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ref")
     rig = small_rig(tmp, hopf_fmu)
     t0 = time.perf_counter()
-    run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp / "ref", progress=lambda m: None)
+    run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp / "ref", progress=REF_PROGRESS.append)
     return rig, tmp / "ref", time.perf_counter() - t0
+
+
+REF_PROGRESS: list[str] = []  # the reference run's progress lines
 
 
 def test_a_new_run_refuses_a_folder_with_a_journal_and_keeps_it(ref):
@@ -229,3 +232,9 @@ def test_a_finished_runs_files_name_its_parameter_rig_and_plant(ref, hopf_fmu):
     assert meta["rig"] == cfg.source and meta["fmu"] == str(hopf_fmu)
     first = json.loads((out / "journal.jsonl").read_text().splitlines()[0])
     assert first["kind"] == "meta" and first["fmu_path"] == str(hopf_fmu)
+
+
+def test_the_progress_names_the_branch_start_with_its_orbit_and_label(ref):
+    rig, out, _ = ref
+    p0 = next(p for p in json.loads((out / "branch.json").read_text())["points"] if p["note"].startswith("branch start"))
+    assert f"branch start: mu={p0['parameter']:.5g} A1={p0['A1']:.5g} ({p0['stability']})" in REF_PROGRESS
