@@ -238,3 +238,12 @@ def test_the_progress_names_the_branch_start_with_its_orbit_and_label(ref):
     rig, out, _ = ref
     p0 = next(p for p in json.loads((out / "branch.json").read_text())["points"] if p["note"].startswith("branch start"))
     assert f"branch start: mu={p0['parameter']:.5g} A1={p0['A1']:.5g} ({p0['stability']})" in REF_PROGRESS
+
+
+def test_the_progress_says_why_each_direction_of_the_trace_stopped(ref):
+    down = [m for m in REF_PROGRESS if m.startswith("trace down: ")]
+    up = [m for m in REF_PROGRESS if m.startswith("trace up: ")]
+    assert len(down) == len(up) == 1
+    ol = RigConfig.from_toml(ref[0]).openloop  # the small rig's window: the descent leaves it
+    assert down[0].startswith(f"trace down: mu left [{ol.down_to:.4g}, {ol.up_to:.4g}]"), down
+    assert len(up[0]) > len("trace up: ")
