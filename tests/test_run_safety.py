@@ -247,3 +247,26 @@ def test_the_progress_says_why_each_direction_of_the_trace_stopped(ref):
     ol = RigConfig.from_toml(ref[0]).openloop  # the small rig's window: the descent leaves it
     assert down[0].startswith(f"trace down: mu left [{ol.down_to:.4g}, {ol.up_to:.4g}]"), down
     assert len(up[0]) > len("trace up: ")
+
+
+def test_the_rig_files_continuation_settings_reach_both_traces(hopf_fmu, tmp_path, monkeypatch):
+    """[continuation] arclength = false (the seed's fixed-amplitude steps) and the sweep's window reach
+    the trace of each direction (the trace itself stubbed: what it is asked is the point here)."""
+    import cbc_master.run
+
+    rig = small_rig(tmp_path, hopf_fmu)
+    rig.write_text(rig.read_text().replace("[continuation]", "[continuation]\narclength = false"))
+    asked = []
+
+    def fake_trace(service, start, direction, *args, **kw):
+        asked.append((direction, kw))
+        return [], "stub"
+
+    monkeypatch.setattr(cbc_master.run, "trace", fake_trace)
+    cfg = RigConfig.from_toml(rig)
+    assert cfg.continuation.arclength is False
+    run_trace(cfg, hopf_fmu, tmp_path / "o", progress=lambda m: None)
+    assert [d for d, _ in asked] == [-1, +1]
+    for _, kw in asked:
+        assert kw["arclength"] is False and kw["max_points"] == 2
+        assert kw["parameter_window"] == (cfg.openloop.down_to, cfg.openloop.up_to)
