@@ -270,3 +270,23 @@ def test_the_rig_files_continuation_settings_reach_both_traces(hopf_fmu, tmp_pat
     for _, kw in asked:
         assert kw["arclength"] is False and kw["max_points"] == 2
         assert kw["parameter_window"] == (cfg.openloop.down_to, cfg.openloop.up_to)
+
+
+def test_a_trace_that_raises_keeps_the_finished_sweep_in_branch_json(hopf_fmu, tmp_path, monkeypatch):
+    """A failure inside the continuation (here: the trace raises) ends the run with status "failed",
+    the error by type, and what was finished (the open-loop sweep, the branch start), never an empty branch."""
+    import cbc_master.run
+
+    def broken_trace(*args, **kw):
+        raise RuntimeError("corrector blew up")
+
+    monkeypatch.setattr(cbc_master.run, "trace", broken_trace)
+    cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    with pytest.raises(RuntimeError, match="corrector blew up"):
+        run_trace(cfg, hopf_fmu, tmp_path / "o", progress=lambda m: None)
+    doc = json.loads((tmp_path / "o" / "branch.json").read_text())
+    assert doc["meta"]["status"] == "failed" and doc["meta"]["error"] == "RuntimeError: corrector blew up"
+    sweep = [p for p in doc["points"] if p["branch"] == "stable-openloop"]
+    cbc = [p for p in doc["points"] if p["branch"] == "cbc"]
+    assert sweep and len(sweep) + len(cbc) == len(doc["points"])
+    assert [p["note"] for p in cbc] == ["branch start from the stable orbit"]  # entered before the trace raised
