@@ -282,8 +282,11 @@ def test_a_trace_that_raises_keeps_the_finished_sweep_in_branch_json(hopf_fmu, t
 
     monkeypatch.setattr(cbc_master.run, "trace", broken_trace)
     cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    said = []
     with pytest.raises(RuntimeError, match="corrector blew up"):
-        run_trace(cfg, hopf_fmu, tmp_path / "o", progress=lambda m: None)
+        run_trace(cfg, hopf_fmu, tmp_path / "o", progress=said.append)
+    assert said[-1] == (f"trace failed: RuntimeError: corrector blew up; what was finished is in "
+                        f"{tmp_path / 'o' / 'branch.json'} and the journal")
     doc = json.loads((tmp_path / "o" / "branch.json").read_text())
     assert doc["meta"]["status"] == "failed" and doc["meta"]["error"] == "RuntimeError: corrector blew up"
     sweep = [p for p in doc["points"] if p["branch"] == "stable-openloop"]
