@@ -102,10 +102,12 @@ def test_stiff_orbits_are_released_again_from_both_sides_then_from_the_side_that
     assert lo < first.A1_target < hi and hi - first.A1_target == pytest.approx(first.A1_target - lo)
     big = hi - first.A1_target
     assert big == pytest.approx(max(3 * max(0.04 * first.A1, 1e-3), 0.15 * first.A1), rel=1e-3)
+    assert f"; stiff orbit, released again from target offsets -/+ {-big:+.3g} {big:+.3g}" in first.stability_method
     side = None
     for p, reqs in rest:  # one release each, on one side throughout
         assert len(reqs) == 1 and p.stability == "stable"
         s = math.copysign(1, reqs[0].A1 - p.A1_target)
+        assert f"; stiff orbit, released again from target offset {reqs[0].A1 - p.A1_target:+.3g}" in p.stability_method
         assert side in (None, s)
         side = s
 
