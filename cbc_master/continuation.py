@@ -453,19 +453,19 @@ def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: flo
 
 
 def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, anchor: Anchor,
-                  K: int, offset: float) -> Problem:
+                  K: int, offset: float, floor: float = 0.05) -> Problem:
     """Pseudo-arclength: predict along the branch's own history in scaled (parameter, amplitude)
     coordinates and correct on the line through the prediction orthogonal to it.
 
     With three points the prediction follows the parabola through them in arclength (a secant of
     two otherwise), and the step is cut so that the tangent turns by at most 0.35 rad: the branch
     bends sharply into a fold, where a straight step overshoots its tip. The bracket half-width
-    `offset` (in units of the line) is kept within [0.025, 1] x the step (a wider bracket would
+    `offset` (in units of the line) is kept within [floor, 1] x the step (a wider bracket would
     interpolate the root over a nonlinear Phi; stiff orbits get releases of their own). The lower
-    bound binds near a Hopf point, where A1 is small next to the step: there the chord's error grows
-    as (half-width / A1)^2 (tyre, 0.05 x the step: A1 4.8 % low at A1 = 0.35 deg; 0.025: 1.9 %,
-    against benchmarks/branch_reference.py), and the certificate's own smallest offset
-    (certificate_delta_min) takes over below it."""
+    bound (the rig's bracket_floor) binds near a Hopf point, where A1 is small next to the step:
+    there the chord's error grows as (half-width / A1)^2 (clean tyre, floor 0.05: A1 4.8 % low at
+    A1 = 0.35 deg; 0.025: 1.9 %, against benchmarks/branch_reference.py), while on a noisy rig held
+    orbits that close to the branch are lost in the noise (its study keeps 0.05)."""
     q = [np.array([p.parameter / sp, p.A1_target / sA]) for p in history[-3:]]
     b = q[-1]
     t = q[-1] - q[-2]
@@ -490,7 +490,7 @@ def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, a
     else:
         pred = b + ds * t
     tp, tA = float(t[0]), float(t[1])
-    h = min(max(offset, 0.025 * ds), 1.0 * ds)
+    h = min(max(offset, floor * ds), 1.0 * ds)
     last = history[-1]
     reach = max(2.0 * ds, 1.5 * h)
     return Problem("line", float(pred[0]) * sp, float(pred[1]) * sA, 0.5 * ds, last.A0, last.omega, anchor,
@@ -563,7 +563,8 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             # the held orbit moves off the branch by less than its target (the more, the more the orbit
             # attracts): scale the bracket by what the last bracket achieved
             offset = delta / reach if reach else _geometric_offset(pts, half_width, A1_step, delta)
-            prob = _line_problem(pts, ds, half_width, A1_step, anchor, K, offset)
+            prob = _line_problem(pts, ds, half_width, A1_step, anchor, K, offset,
+                                 service.cfg.continuation.bracket_floor)
         else:
             A1t = last.A1_target + direction * A1_step
             if len(pts) >= 2 and pts[-1].A1_target != pts[-2].A1_target:

@@ -340,6 +340,10 @@ class Continuation(Section):
     certificate_min_rate: NonNegative = _unit("1/s", "net release growth rates below this are noise", default=0.0)
     certificate_sides: Literal[1, 2] = _unit("", "releases that must agree for a verdict: 1 (the other side may be "
                                              "within the noise) or 2 (noisy rigs: both sides)", default=1)
+    bracket_floor: Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(1)] = _unit(
+        "1", "smallest half-width of a pseudo-arclength step's bracket, fraction of the step: smaller puts "
+             "the chord's root closer where A1 is small next to the step (near a Hopf point), larger keeps "
+             "the held orbits out of a noisy rig's noise", default=0.05)
     target_harmonics: Annotated[int, Strict(), Ge(0), Le(20)] = _unit(
         "", "corrector regression: harmonics of the shape-matched target (more follow non-circular orbits "
             "better; on a noisy rig the high ones are noise)", default=2)

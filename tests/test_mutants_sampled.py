@@ -703,3 +703,17 @@ def test_the_default_rig_falls_back_to_the_checkout_path_when_shimmy_fmu_cannot_
         assert default_rig() == "fmu_src/tyre_caster.rig.toml"
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, package=None: None)
     assert default_rig() == "fmu_src/tyre_caster.rig.toml"
+
+
+def test_a_line_brackets_half_width_is_the_offset_within_the_rigs_floor_and_one_step():
+    """The bracket's half-width on a pseudo-arclength line is the certificate's offset, but at least
+    bracket_floor x the step (the rig's setting) and at most the step."""
+    from cbc_master.continuation import _line_problem
+
+    hist = _pts([(1.0, 0.1), (1.1, 0.2)])
+    for offset, floor, ds, h in ((1e-4, 0.05, 0.5, 0.025), (1e-4, 0.025, 0.5, 0.0125), (0.2, 0.025, 0.5, 0.2),
+                                 (3.0, 0.05, 0.5, 0.5)):
+        assert _line_problem(hist, ds, 0.1, 0.1, None, 0, offset, floor).offset == pytest.approx(h)
+    assert _line_problem(hist, 0.5, 0.1, 0.1, None, 0, 1e-4).offset == pytest.approx(0.025)  # default floor 0.05
+    from cbc_master.rig import RigConfig as RC
+    assert RC.from_toml(TYRE_RIG).continuation.bracket_floor == 0.025
