@@ -356,9 +356,10 @@ def fit_root(nodes: list, phi: Callable, sem: Callable, floor: float = 1e-12) ->
         return None
     x = np.array([e[0] for e in ok], dtype=float)
     sd = _floored([sem(r) for _, r in ok], floor)
-    xm, c, cov = _wls(x, np.array([phi(xi, r) for xi, r in ok]), sd)
-    if c[1] == 0.0:
-        return None
+    y = np.array([phi(xi, r) for xi, r in ok])
+    xm, c, cov = _wls(x, y, sd)
+    if not abs(c[1]) * float(np.ptp(x)) > 1e-12 * float(np.max(np.abs(y))):
+        return None  # flat within rounding (an exact 0 slope comes out as ~1e-17): no root, not one at 1e16
     u = -c[0] / c[1]  # root, relative to xm
     x_err = math.sqrt(max(cov[0, 0] + u * u * cov[1, 1] + 2 * u * cov[0, 1], 0.0)) / abs(c[1])
     sdA = _floored([r.A1_sem for _, r in ok], floor)

@@ -157,6 +157,7 @@ def test_a_walk_that_brackets_at_once_holds_from_the_middle_of_its_bracket():
     later = plant.seen[1:]
     assert [r.anchor.A1 for r in later] == pytest.approx([0.5 * (walk.A1 + stable_A)] * len(later))
     assert {r.anchor.harmonics for r in later} == {make_corrector("bracket").harmonics}
+    assert {r.harmonics for r in later} == {make_corrector("bracket").harmonics}  # the target is shape-matched
     assert start.A1 == pytest.approx(branch_A(MU0, -1), rel=5e-3)
 
 

@@ -717,3 +717,13 @@ def test_a_line_brackets_half_width_is_the_offset_within_the_rigs_floor_and_one_
     assert _line_problem(hist, 0.5, 0.1, 0.1, None, 0, 1e-4).offset == pytest.approx(0.025)  # default floor 0.05
     from cbc_master.rig import RigConfig as RC
     assert RC.from_toml(TYRE_RIG).continuation.bracket_floor == 0.025
+
+
+def test_the_weighted_root_of_a_line_of_unit_slope_is_found_and_a_flat_line_has_none():
+    from cbc_master.correctors import fit_root
+
+    res = lambda a: SimpleNamespace(settled=True, A1=a, A1_sem=0.01, R_sem=0.01)  # noqa: E731
+    nodes = [(0.25, res(1.0)), (0.5, res(1.5)), (1.0, res(2.5))]   # A1 = 0.5 + 2 x
+    fit = fit_root(nodes, lambda x, r: x - 0.625, lambda r: 0.01)  # Phi = x - 0.625: slope exactly 1
+    assert fit is not None and fit.x == pytest.approx(0.625) and fit.A1 == pytest.approx(1.75) and fit.nodes == 3
+    assert fit_root(nodes, lambda x, r: 0.3, lambda r: 0.01) is None  # Phi flat: no root
