@@ -727,3 +727,35 @@ def test_the_weighted_root_of_a_line_of_unit_slope_is_found_and_a_flat_line_has_
     fit = fit_root(nodes, lambda x, r: x - 0.625, lambda r: 0.01)  # Phi = x - 0.625: slope exactly 1
     assert fit is not None and fit.x == pytest.approx(0.625) and fit.A1 == pytest.approx(1.75) and fit.nodes == 3
     assert fit_root(nodes, lambda x, r: 0.3, lambda r: 0.01) is None  # Phi flat: no root
+
+
+def test_a_sweep_chain_kicks_then_runs_on_with_the_sweeps_gate_to_its_end_and_says_so():
+    """A chain (continuation._run_chain) on a fake runner: one kick, then open-loop runs that continue
+    from the instance's state, every one with the sweep's own gate, up to and including `until`; its
+    messages name the kicked orbit and each point."""
+    from cbc_master.continuation import SweepChain, _run_chain
+    from cbc_master.evaluation import EvalResult
+    from cbc_master.service import Cost
+
+    class Runner:
+        def __init__(self):
+            self.cfg = SimpleNamespace(parameter="mu")
+            self.rig = SimpleNamespace(supports_snapshots=False, free=lambda s: None)
+            self.cost, self.seen = Cost(), []
+
+        def evaluate(self, reqs):
+            self.seen += reqs
+            self.cost.evaluations += len(reqs)
+            return [EvalResult(True, 0.5, 0.0, 6.0, 0.52, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, {}, 1.0, 0.0, 10)
+                    for _ in reqs]
+
+    gate = (8, 2e-3, 5e-3, 60.0)
+    run = Runner()
+    pts, lost, why, msgs = _run_chain(run, SweepChain(-0.5, +1, -0.2), 0.1, 0.02, 3, gate)
+    assert why is None and lost == []
+    assert [r.parameter for r in run.seen] == pytest.approx([-0.5, -0.4, -0.3, -0.2])  # the end included
+    assert run.seen[0].kick and not any(r.kick for r in run.seen[1:])
+    assert all(r.gate == gate and r.start == "continue" and not r.control for r in run.seen)
+    assert [p.parameter for p in pts] == pytest.approx([-0.5, -0.4, -0.3, -0.2])
+    assert msgs[0] == "open loop mu=-0.5 (kick): A1=0.5 peak=0.52 omega=6"
+    assert msgs[1] == "open loop mu=-0.4: A1=0.5 peak=0.52 omega=6 settled=True" and len(msgs) == 4
