@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 from pathlib import Path
 
@@ -27,24 +28,42 @@ def sides(doc: dict) -> tuple[list[dict], list[dict]]:
     return cbc[: i + 1], cbc[i:]
 
 
+def load_branch(path: str | None) -> dict:
+    """A branch.json / bifurcation.json; None: results/bifurcation.json as committed (HEAD)."""
+    if path:
+        return json.loads(Path(path).read_text())
+    return json.loads(subprocess.run(["git", "show", "HEAD:results/bifurcation.json"], cwd=ROOT,
+                                     capture_output=True, text=True, check=True).stdout)
+
+
+def side_curve(side: list[dict]) -> tuple[list[float], list[float]]:
+    """(parameters, A1) of one side, sorted, each parameter once."""
+    side = sorted({round(p["parameter"], 9): p for p in side}.values(), key=lambda p: p["parameter"])
+    return [p["parameter"] for p in side], [p["A1"] for p in side]
+
+
+def interpolate(V: list[float], A: list[float], p: float) -> float:
+    """A1 of the side at parameter p: cubic spline (linear with 3 points or fewer); nan outside."""
+    if not V[0] <= p <= V[-1]:
+        return math.nan
+    return float(CubicSpline(V, A)(p)) if len(V) > 3 else float(np.interp(p, V, A))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("new")
     ap.add_argument("old", nargs="?")
     ap.add_argument("--tol", type=float, default=0.2, help="percent; differences above are flagged")
     args = ap.parse_args()
-    new = json.loads(Path(args.new).read_text())
-    old = json.loads(Path(args.old).read_text() if args.old else subprocess.run(
-        ["git", "show", "HEAD:results/bifurcation.json"], cwd=ROOT, capture_output=True, text=True, check=True).stdout)
+    new, old = load_branch(args.new), load_branch(args.old)
     worst, n, over = 0.0, 0, 0
     for name, o, m in zip(("towards Hopf", "past the fold"), sides(old), sides(new)):
-        o = sorted({round(p["parameter"], 9): p for p in o}.values(), key=lambda p: p["parameter"])
-        V, A = [p["parameter"] for p in o], [p["A1"] for p in o]
+        V, A = side_curve(o)
         for p in m:
-            if not V[0] <= p["parameter"] <= V[-1]:
+            a = interpolate(V, A, p["parameter"])
+            if math.isnan(a):
                 print(f"{name:13s} {p['parameter']:.4f}: outside the old side [{V[0]:.4f}, {V[-1]:.4f}]")
                 continue
-            a = float(CubicSpline(V, A)(p["parameter"])) if len(V) > 3 else float(np.interp(p["parameter"], V, A))
             rel = 100 * (p["A1"] / a - 1)
             worst, n, over = max(worst, abs(rel)), n + 1, over + (abs(rel) > args.tol)
             print(f"{name:13s} {p['parameter']:.4f}: A1 {p['A1']:.5f}, old {a:.5f}, {rel:+.3f} %"

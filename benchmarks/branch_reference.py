@@ -15,21 +15,16 @@ fold the point lies on, as benchmarks/branch_compare.py) from that reference.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import subprocess
 import sys
 import tempfile
 import tomllib
 from pathlib import Path
 
-import numpy as np
-from scipy.interpolate import CubicSpline
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from branch_compare import sides  # noqa: E402
+from branch_compare import interpolate, load_branch, side_curve, sides  # noqa: E402
 
 RIG = ROOT / "fmu_src" / "tyre_caster.rig.toml"
 HARMONICS = 6   # the bracket corrector's zero problem (cbc_master.correctors.BracketCorrector)
@@ -73,14 +68,6 @@ def reference_A1(service, point: dict, anchor_time: float, tol: float = 1e-7, mo
     return r0.A1 + w * (r1.A1 - r0.A1), f"{most} evaluations, |Phi| {abs(f1):.1e}, interpolated"
 
 
-def spline_at(side: list[dict], p: float) -> float:
-    side = sorted({round(q["parameter"], 9): q for q in side}.values(), key=lambda q: q["parameter"])
-    V, A = [q["parameter"] for q in side], [q["A1"] for q in side]
-    if not V[0] <= p <= V[-1]:
-        return math.nan
-    return float(CubicSpline(V, A)(p)) if len(V) > 3 else float(np.interp(p, V, A))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("new")
@@ -90,9 +77,7 @@ def main() -> None:
     ap.add_argument("--only-over", type=float, metavar="PCT",
                     help="only the points where NEW and OLD differ by more than PCT percent (plus every 4th)")
     args = ap.parse_args()
-    new = json.loads(Path(args.new).read_text())
-    old = json.loads(Path(args.old).read_text() if args.old else subprocess.run(
-        ["git", "show", "HEAD:results/bifurcation.json"], cwd=ROOT, capture_output=True, text=True, check=True).stdout)
+    new, old = load_branch(args.new), load_branch(args.old)
     import build_fmu
     from cbc_master.journal import Journal
     from cbc_master.service import EvaluationService
@@ -103,8 +88,9 @@ def main() -> None:
         service = EvaluationService(cfg, cfg.fmu, Journal(Path(tmp) / "journal.jsonl"))
         anchor_time = cfg.continuation.anchor_time
         for name, m, o in zip(("towards Hopf", "past the fold"), sides(new), sides(old)):
+            V, A = side_curve(o)
             for i, p in enumerate(m):
-                a_old = spline_at(o, p["parameter"])
+                a_old = interpolate(V, A, p["parameter"])
                 d_old = 100 * (p["A1"] / a_old - 1)
                 if args.only_over is not None and not (abs(d_old) > args.only_over or i % 4 == 0):
                     continue

@@ -340,8 +340,6 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--sample must be a positive number of mutants, got {args.sample}")
     if not args.report_only:
         check_mutmut_version(ap)
-
-    if not args.report_only:
         setup_clone(clone, args.source, args.keep, args.include_reporting, not args.without_survivor_tests,
                     args.commit, args.tests_from)
         t0 = time.perf_counter()
