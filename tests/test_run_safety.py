@@ -220,6 +220,9 @@ def test_a_finished_run_says_how_the_parameter_moved_and_why_each_trace_stopped(
     # the small rig's sweep window is [-0.6, -0.45]: both traces stop when they leave it, and say so
     assert set(meta["stop_reasons"]) == {"down", "up"}
     assert all(why.startswith("mu left [-0.6, -0.45]") for why in meta["stop_reasons"].values())
+    # the progress said the same, once per direction
+    assert [m for m in REF_PROGRESS if m.startswith(("trace down: ", "trace up: "))] == [
+        f"trace {d}: {meta['stop_reasons'][d]}" for d in ("down", "up")]
 
 
 def test_a_finished_runs_files_name_its_parameter_rig_and_plant(ref, hopf_fmu):
@@ -238,15 +241,6 @@ def test_the_progress_names_the_branch_start_with_its_orbit_and_label(ref):
     rig, out, _ = ref
     p0 = next(p for p in json.loads((out / "branch.json").read_text())["points"] if p["note"].startswith("branch start"))
     assert f"branch start: mu={p0['parameter']:.5g} A1={p0['A1']:.5g} ({p0['stability']})" in REF_PROGRESS
-
-
-def test_the_progress_says_why_each_direction_of_the_trace_stopped(ref):
-    down = [m for m in REF_PROGRESS if m.startswith("trace down: ")]
-    up = [m for m in REF_PROGRESS if m.startswith("trace up: ")]
-    assert len(down) == len(up) == 1
-    ol = RigConfig.from_toml(ref[0]).openloop  # the small rig's window: the descent leaves it
-    assert down[0].startswith(f"trace down: mu left [{ol.down_to:.4g}, {ol.up_to:.4g}]"), down
-    assert len(up[0]) > len("trace up: ")
 
 
 def test_the_rig_files_continuation_settings_reach_both_traces(hopf_fmu, tmp_path, monkeypatch):
