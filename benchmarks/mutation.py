@@ -35,6 +35,10 @@ test process that has used under a CPU second after 45 s and started nothing, re
 mutant in a fresh pytest process (no fork; MUTANT_UNDER_TEST set before Python starts, so worker
 processes run the mutant too) on the tests mutmut maps to its function, and reports that verdict
 (--keep keeps the earlier ones, in mutation-hung.json of the clone). Of the 20: 7 killed, 13 survived.
+A second kind (session 7: two ``run_chains`` mutants): the test computes for a while, then waits for
+ever on a thread the mutant killed. The script also kills a test process whose process tree has used
+no CPU for 180 s, and re-tests it the same way; a fresh process that stalls too is a 'timeout' (killed,
+as mutmut counts its own timeouts: the mutant is detected, the run would never finish).
 
 Careful with --keep after editing tests: mutmut 3.10 then forgets the results of every mutant the
 changed tests reach, killed ones included, so a kept sample must be re-tested whole.
@@ -247,20 +251,66 @@ def generate_only(clone: Path) -> None:
 HUNG_FILE = "mutation-hung.json"   # mutants whose forked test process hung, and their fresh-process verdict
 
 
-def kill_hung_children(run: subprocess.Popen, idle_after: float = 45.0) -> list[str]:
-    """While mutmut runs: kill each forked test process ("mutmut: NAME") that has used less than a
-    CPU second after `idle_after` s and started nothing (the fork + worker-pool hang: such a child
-    never runs a test, mutmut would wait for ever, and counts a killed one as 'segfault', i.e. killed).
-    Returns the names killed, for :func:`retest_in_fresh_processes`."""
+def process_table() -> dict[str, tuple[str, int, int, str]]:
+    """pid -> (parent pid, seconds since start, CPU seconds, command line), from ``ps``."""
+    ps = subprocess.run(["ps", "-eo", "pid=,ppid=,etimes=,times=,args="], capture_output=True, text=True).stdout
+    rows = [line.split(None, 4) for line in ps.splitlines() if len(line.split(None, 4)) == 5]
+    return {pid: (ppid, int(elapsed), int(cpu), cmd) for pid, ppid, elapsed, cpu, cmd in rows}
+
+
+def tree_cpu(table: dict[str, tuple[str, int, int, str]], root: str) -> tuple[int, frozenset[str]]:
+    """CPU seconds of ``root`` and its live descendants, and their pids: a tree whose pair stays the
+    same for minutes runs nothing (waiting on a lock, a queue or a thread that died)."""
+    children: dict[str, list[str]] = collections.defaultdict(list)
+    for pid, (ppid, *_rest) in table.items():
+        children[ppid].append(pid)
+    seen, todo = set(), [root]
+    while todo:
+        pid = todo.pop()
+        if pid in table and pid not in seen:
+            seen.add(pid)
+            todo += children[pid]
+    return sum(table[p][2] for p in seen), frozenset(seen)
+
+
+class StallGuard:
+    """Tells when a process tree has stopped working: its CPU seconds and live pids unchanged for
+    `stall_after` wall seconds. Why: a mutant can make a test wait for ever after it has computed
+    for a while (a thread that died on the mutant while the main thread waits on its queue), and
+    mutmut's limit is on CPU seconds, so it would wait with it."""
+
+    def __init__(self, stall_after: float):
+        self.stall_after = stall_after
+        self.last: dict[str, tuple[tuple[int, frozenset[str]], float]] = {}
+
+    def stalled(self, table: dict[str, tuple[str, int, int, str]], pid: str, now: float) -> bool:
+        state = tree_cpu(table, pid)
+        seen = self.last.get(pid)
+        if seen is None or seen[0] != state:
+            self.last[pid] = (state, now)
+            return False
+        return now - seen[1] > self.stall_after
+
+
+def kill_hung_children(run: subprocess.Popen, idle_after: float = 45.0, stall_after: float = 180.0) -> list[str]:
+    """While mutmut runs: kill each forked test process ("mutmut: NAME") that hangs, i.e. that
+    either has used less than a CPU second after `idle_after` s and started nothing (the fork +
+    worker-pool hang: such a child never runs a test, mutmut would wait for ever, and counts a killed
+    one as 'segfault', i.e. killed), or whose process tree has stopped using CPU for `stall_after` s
+    (:class:`StallGuard`). Returns the names killed, for :func:`retest_in_fresh_processes`."""
     hung: list[str] = []
+    guard = StallGuard(stall_after)
     while run.poll() is None:
-        ps = subprocess.run(["ps", "-eo", "pid=,ppid=,etimes=,times=,args="], capture_output=True, text=True).stdout
-        rows = [line.split(None, 4) for line in ps.splitlines() if len(line.split(None, 4)) == 5]
-        parents = {r[1] for r in rows}
-        for pid, _, elapsed, cpu, cmd in rows:
-            if cmd.startswith("mutmut: ") and int(elapsed) > idle_after and int(cpu) < 1 and pid not in parents:
+        table = process_table()
+        parents = {ppid for ppid, *_rest in table.values()}
+        now = time.monotonic()
+        for pid, (_, elapsed, cpu, cmd) in table.items():
+            if not cmd.startswith("mutmut: "):
+                continue
+            fork_hang = elapsed > idle_after and cpu < 1 and pid not in parents
+            if fork_hang or guard.stalled(table, pid, now):
                 hung.append(cmd.split()[1])
-                subprocess.run(["kill", "-9", pid])
+                subprocess.run(["kill", "-9", *tree_cpu(table, pid)[1]])
         time.sleep(10)
     return hung
 
@@ -278,14 +328,29 @@ def retest_in_fresh_processes(clone: Path, names: list[str]) -> dict[str, str]:
             verdicts[name] = "no tests"
             continue
         env = dict(env_for(clone), MUTANT_UNDER_TEST=name)
-        try:
-            r = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", *cfg["pytest_add_cli_args"], *tests],
-                               cwd=clone / "mutants", env=env, capture_output=True, text=True, timeout=900)
-            verdicts[name] = "killed" if r.returncode else "survived"
-        except subprocess.TimeoutExpired:
-            verdicts[name] = "timeout"
+        verdicts[name] = run_guarded([sys.executable, "-m", "pytest", "-x", "-q", *cfg["pytest_add_cli_args"],
+                                      *tests], cwd=clone / "mutants", env=env)
         print(f"  fresh process: {verdicts[name]:8s} {name}", flush=True)
     return verdicts
+
+
+def run_guarded(cmd: list[str], cwd: Path, env: dict[str, str], stall_after: float = 180.0,
+                limit: float = 1800.0) -> str:
+    """Run one mutant's tests: 'killed' if they fail, 'survived' if they pass, 'timeout' if the process
+    tree stalls (:class:`StallGuard`) or outlasts `limit` s; a stall that the mutant causes is a
+    detection, as mutmut counts its own timeouts."""
+    with open(os.devnull, "w") as devnull:
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=devnull, stderr=devnull)
+        guard, t0 = StallGuard(stall_after), time.monotonic()
+        while proc.poll() is None:
+            time.sleep(5)
+            now = time.monotonic()
+            table = process_table()
+            if now - t0 > limit or guard.stalled(table, str(proc.pid), now):
+                subprocess.run(["kill", "-9", *tree_cpu(table, str(proc.pid))[1]])
+                proc.wait()
+                return "timeout"
+    return "killed" if proc.returncode else "survived"
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
