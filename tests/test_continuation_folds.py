@@ -244,3 +244,17 @@ def test_each_point_is_reported_once_in_the_progress_with_its_cost_and_no_note_w
     for m, p in zip(lines, pts):
         assert m.startswith(f"CBC point mu={p.parameter:.5g} A1_target={p.A1_target:.5g} A1={p.A1:.5g} {p.stability}")
         assert m.endswith(f"{p.evaluations} evaluations, {p.sim_time:.0f} s simulated)"), m
+
+
+def test_a_slowly_attracting_stiff_orbit_is_decided_by_where_its_far_release_comes_to_rest():
+    """Slow plant (s = 0.05) on a noisy rig: the bracket's releases stay within the noise, and the far
+    releases return over several periods, so they end off the interpolated orbit (departure from it:
+    not "towards"); where they come to rest says the orbit attracts (records.settling). Every point on
+    the stable side clear of the fold is stable by that, not by the held-orbit response."""
+    plant = AmplitudePlant(s=0.05, continuation=settings(certificate_noise=0.01))
+    pts, _, _, _ = traced(plant, entered(plant), +1, points_after_fold=3)
+    clear = [p for p in pts if p.A1 > FOLD_A and p.parameter > FOLD_MU + 0.01]
+    assert len(clear) >= 3
+    for p in clear:
+        assert p.stability == "stable", (p.parameter, p.stability_method)
+        assert "stiff orbit, released again" in p.stability_method and "response" not in p.stability_method

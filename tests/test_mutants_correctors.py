@@ -436,3 +436,37 @@ def test_release_bisection_stops_at_an_unusable_midpoint_with_the_bracket_it_has
     assert len(svc.seen) == 5 and len(sol.samples) == 4  # the pair, two midpoints; the third unusable
     lo, hi = map(float, sol.note.split("[")[1].rstrip("]").split(", "))
     assert hi - lo == pytest.approx(1.0 / 4) and lo <= ROOT_P <= hi  # [0.6875, 1.6875] halved twice and sol.value == pytest.approx(0.5 * (lo + hi))
+
+
+def test_a_regression_root_above_every_settled_node_takes_the_brackets_upper_node_for_the_orbit():
+    """The fitted line may put the root past the last settled node (here the bracket's upper Phi is an
+    outlier with a huge stated error, so the line follows the other nodes to a root above it): the
+    orbit's other measures then come from the nearest settled node, here the bracket's own upper node,
+    on both sides (weight 1/2), not from an empty list."""
+    from cbc_master.correctors import RegressionCorrector
+
+    X0 = 1.024
+
+    @dataclass
+    class Outlier:
+        seen: list = field(default_factory=list)
+
+        def evaluate(self, requests):
+            out = []
+            for r in requests:
+                first_upper = len(self.seen) == 1
+                self.seen.append(r)
+                phi = 0.05 if first_upper else r.parameter - X0
+                sem = 1e3 if first_upper else 1e-4
+                R = r.A1 - phi
+                out.append(EvalResult(True, R, 0.0, 6.0, R, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, {}, 1.0, 0.0, 10,
+                                      R_mean=R, A1_sem=sem, R_sem=sem))
+            return out
+
+    svc = Outlier()
+    sol = RegressionCorrector().solve(svc, prob(1.0, 0.08))
+    xs = [r.parameter for r in svc.seen]
+    assert xs[:2] == [0.98, 1.02] and len(xs) == 4 and max(xs) < X0   # every node below the line's root
+    assert sol.value == pytest.approx(X0, abs=1e-6) and sol.A1 == pytest.approx(0.4, abs=1e-6)
+    (xa, _), (xb, rb), w = sol.bracket
+    assert xa == xb == 1.02 and rb is sol.released[1][1] and w == 0.5

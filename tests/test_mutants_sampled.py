@@ -759,3 +759,38 @@ def test_a_sweep_chain_kicks_then_runs_on_with_the_sweeps_gate_to_its_end_and_sa
     assert [p.parameter for p in pts] == pytest.approx([-0.5, -0.4, -0.3, -0.2])
     assert msgs[0] == "open loop mu=-0.5 (kick): A1=0.5 peak=0.52 omega=6"
     assert msgs[1] == "open loop mu=-0.4: A1=0.5 peak=0.52 omega=6 settled=True" and len(msgs) == 4
+
+
+def test_a_journaled_sweep_is_taken_with_its_cost_and_one_from_before_costs_were_journaled_with_none(tmp_path):
+    """A resume takes the finished sweep from the journal without running the plant; its cost is the
+    one journaled with it (a journal written before costs were journaled has none: zero, no crash)."""
+    from cbc_master.journal import Journal
+    from cbc_master.records import make_point
+    from cbc_master.run import run_sweep
+    from cbc_master.service import Cost
+
+    class NoPlant:
+        cfg = None
+
+        def evaluate(self, requests):
+            raise AssertionError("the sweep was in the journal: nothing to evaluate")
+
+    from dataclasses import asdict
+
+    from cbc_master.evaluation import EvalResult
+
+    res = EvalResult(True, 0.3, 0.0, 6.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, {}, 1.0, 0.0, 10)
+    pt = make_point("open-loop", "sweep", 1.5, math.nan, res, 1, 1.0, 0.0, stability="stable")
+    for i, cost in enumerate([{"evaluations": 7, "sim_time": 42.5, "restarts": 2}, None]):
+        path = tmp_path / f"r{i}" / "journal.jsonl"
+        entry = {"kind": "sweep", "points": [asdict(pt)], "lost": [[1.4, 1.5]], "failure": None}
+        if cost is not None:
+            entry["cost"] = cost
+        Journal(path).append(entry)
+        j = Journal(path, "resume")
+        said = []
+        points, lost, failure, got = run_sweep(NoPlant(), j, said.append)
+        j.close()
+        assert [p.parameter for p in points] == [1.5] and lost == [(1.4, 1.5)] and failure is None
+        assert said == ["open-loop sweep: taken from the journal"]
+        assert got == (Cost(7, 42.5, restarts=2) if cost else Cost())
