@@ -453,7 +453,7 @@ def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: flo
 
 
 def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, anchor: Anchor,
-                  K: int, offset: float, floor: float = 0.05) -> Problem:
+                  K: int, offset: float, floor: float) -> Problem:
     """Pseudo-arclength: predict along the branch's own history in scaled (parameter, amplitude)
     coordinates and correct on the line through the prediction orthogonal to it.
 

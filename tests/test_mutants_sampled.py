@@ -579,7 +579,7 @@ def test_a_three_point_prediction_is_computed_without_a_zero_division():
     hist = _pts([(1.0, 0.1), (1.1, 0.2), (1.15, 0.3)])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        prob = _line_problem(hist, 1.0, 0.1, 0.1, None, 0, 0.1)
+        prob = _line_problem(hist, 1.0, 0.1, 0.1, None, 0, 0.1, 0.05)
     assert all(math.isfinite(v) for v in (prob.parameter, prob.A1, *prob.direction))
 
 
@@ -594,7 +594,7 @@ def test_a_step_is_cut_where_the_tangent_would_turn_by_more_than_035_rad_over_it
     hist = _pts([(math.sin(t) / kappa, (1 - math.cos(t)) / kappa) for t in th])
     last = (hist[-1].parameter, hist[-1].A1_target)
     for ds, cut in ((0.5, False), (1.0, False), (2.0, True)):
-        prob = _line_problem(hist, ds, 1.0, 1.0, None, 0, 0.1)
+        prob = _line_problem(hist, ds, 1.0, 1.0, None, 0, 0.1, 0.05)
         step = math.hypot(prob.parameter - last[0], prob.A1 - last[1])
         assert (step < 0.97 * ds) == cut, (ds, step)
         if cut:
@@ -714,7 +714,6 @@ def test_a_line_brackets_half_width_is_the_offset_within_the_rigs_floor_and_one_
     for offset, floor, ds, h in ((1e-4, 0.05, 0.5, 0.025), (1e-4, 0.025, 0.5, 0.0125), (0.2, 0.025, 0.5, 0.2),
                                  (3.0, 0.05, 0.5, 0.5)):
         assert _line_problem(hist, ds, 0.1, 0.1, None, 0, offset, floor).offset == pytest.approx(h)
-    assert _line_problem(hist, 0.5, 0.1, 0.1, None, 0, 1e-4).offset == pytest.approx(0.025)  # default floor 0.05
     from cbc_master.rig import RigConfig as RC
     assert RC.from_toml(TYRE_RIG).continuation.bracket_floor == 0.025
 
