@@ -8,6 +8,7 @@
     python benchmarks/mutation.py --without-survivor-tests   # the selection before tests/test_mutation_survivors.py
     python benchmarks/mutation.py --sample 500 --seed 1      # a uniform random sample of the mutants (see below)
     python benchmarks/mutation.py --keep --sample 500 --seed 1   # the same sample: re-test what is not killed yet
+    python benchmarks/mutation.py --plant --clone /tmp/plant-mut --sample 60   # the plant package instead
 
 What it does, in a clone of the committed state (never in the working tree):
 
@@ -69,6 +70,14 @@ Excluded from mutation unless --include-reporting: ``cbc_master/plots.py`` (matp
 test asserts on a figure) and ``cbc_master/study.py`` and ``cbc_master/noise_study.py`` (the whole-paper
 study and the noisy-rig study, reached only by tests/test_reproduce.py and an end-to-end noise-study
 test, minutes per run). Mutating them adds ~1800 mutants the fast subset cannot kill.
+
+The plant (--plant): the same on the plant package ``fmu_src/tyre_caster`` (physics, kernel, linear
+analysis, CLI), on the tests that call it in-process (PLANT_TESTS: physics against closed forms, the
+linear analysis two ways, the FMU slave against the in-process plant, the FMI status rules), without
+the two slowest (PLANT_SLOW). mutmut 3 mutates only packages at the top of the tree, so the clone gets
+a copy of the package there; tests that run the plant in a subprocess or inside a built FMU do not run
+the mutant (the CLI's range checks are tested both ways, so those mutants may survive here and be
+killed by the whole suite).
 """
 from __future__ import annotations
 
@@ -131,6 +140,19 @@ TESTS = [
     "tests/test_scheduling.py::test_sweep_chains_visit_every_grid_point_once_down_chains_first",
     "tests/test_scheduling.py::test_a_kick_is_a_cold_start_journaled_and_replayed_even_when_it_begins_a_chain",
 ]
+# --plant: the plant package (fmu_src/tyre_caster), on the tests that call it in-process
+PLANT = "tyre_caster"
+PLANT_TESTS = [
+    "tests/test_plant_physics.py",
+    "tests/test_plant_dynamics.py",
+    "tests/test_plant_sliding_merge.py",
+    "tests/test_fmu.py",          # the slave (shimmy_tyrecaster_slave) drives the plant in-process
+    "tests/test_fmu_status.py",
+]
+PLANT_SLOW = [  # 20-30 s each before mutmut's trampolines slow the kernel's inner loop
+    "tests/test_plant_sliding_merge.py::test_fold_is_converged_in_the_step_and_independent_of_the_split",
+    "tests/test_plant_dynamics.py::test_nonlinear_model_decays_below_and_grows_above_v_cr[0.97-False]",
+]
 SURVIVOR_TESTS = "tests/test_mutation_survivors.py"  # tests written against the survivors of the first run
 MUTANT_TESTS = "tests/test_mutants_*.py"  # per-module tests written against later survivors (all of them, sorted)
 
@@ -145,17 +167,22 @@ def toml_list(xs: list[str]) -> str:
     return "[" + ", ".join(f'"{x}"' for x in xs) + "]"
 
 
-def mutmut_config(include_reporting: bool, survivor_tests: bool, clone: Path) -> str:
-    selection = list(TESTS)
-    if survivor_tests:
-        selection += survivor_test_files(clone)
-    for t in SLOW + CLONE_FAILS:
-        selection += ["--deselect", t]
+def mutmut_config(include_reporting: bool, survivor_tests: bool, clone: Path, plant: bool = False) -> str:
+    if plant:
+        selection = list(PLANT_TESTS)
+        for t in PLANT_SLOW:
+            selection += ["--deselect", t]
+    else:
+        selection = list(TESTS)
+        if survivor_tests:
+            selection += survivor_test_files(clone)
+        for t in SLOW + CLONE_FAILS:
+            selection += ["--deselect", t]
     return "\n".join([
         "",
         "[tool.mutmut]",
-        'source_paths = ["cbc_master/"]',
-        f"do_not_mutate = {toml_list([] if include_reporting else REPORTING)}",
+        f'source_paths = ["{PLANT if plant else "cbc_master"}/"]',
+        f"do_not_mutate = {toml_list([] if include_reporting or plant else REPORTING)}",
         'also_copy = ["build_fmu.py", "docs/", "fmu_src/"]',
         # deterministic hypothesis examples, so a verdict does not depend on the draw
         'pytest_add_cli_args = ["-p", "no:cacheprovider", "--hypothesis-seed=0"]',
@@ -165,7 +192,7 @@ def mutmut_config(include_reporting: bool, survivor_tests: bool, clone: Path) ->
 
 
 def setup_clone(clone: Path, source: Path, keep: bool, include_reporting: bool, survivor_tests: bool,
-                commit: str | None = None, tests_from: Path | None = None) -> None:
+                commit: str | None = None, tests_from: Path | None = None, plant: bool = False) -> None:
     if clone.exists() and not keep:
         shutil.rmtree(clone)
     if not clone.exists():
@@ -176,10 +203,14 @@ def setup_clone(clone: Path, source: Path, keep: bool, include_reporting: bool, 
         tree = tests_from or source
         for f in survivor_test_files(tree):
             shutil.copy2(tree / f, clone / f)
+    if plant:  # mutmut 3 mutates only packages at the top of the tree: a copy of fmu_src/tyre_caster there,
+        # which PYTHONPATH=mutants/ then puts before the editable install's (fmu_src/ stays for the FMU build)
+        shutil.copytree(clone / "fmu_src" / PLANT, clone / PLANT, dirs_exist_ok=True,
+                        ignore=shutil.ignore_patterns("__pycache__"))
     py = clone / "pyproject.toml"
     text = py.read_text()
     text = text.split("\n[tool.mutmut]")[0].rstrip("\n") + "\n"
-    py.write_text(text + mutmut_config(include_reporting, survivor_tests, clone))
+    py.write_text(text + mutmut_config(include_reporting, survivor_tests, clone, plant))
     (clone / "mutants").mkdir(exist_ok=True)  # must exist before Python starts (see the docstring)
 
 
@@ -393,6 +424,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tests-from", type=Path,
                     help=f"copy {SURVIVOR_TESTS} and {MUTANT_TESTS} from this working tree into the clone"
                          " (default: --source); the rest of the clone stays at the commit")
+    ap.add_argument("--plant", action="store_true",
+                    help=f"mutate the plant package ({PLANT}, fmu_src/{PLANT}) instead of cbc_master/, on its tests")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--sample", type=int, metavar="N",
                     help="test a uniform random sample of N mutants (see the docstring); with --report-only,"
@@ -406,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.report_only:
         check_mutmut_version(ap)
         setup_clone(clone, args.source, args.keep, args.include_reporting, not args.without_survivor_tests,
-                    args.commit, args.tests_from)
+                    args.commit, args.tests_from, args.plant)
         t0 = time.perf_counter()
         names = list(args.mutants)
         drawn = json.loads(sample_file.read_text()) if args.keep and sample_file.exists() else None
