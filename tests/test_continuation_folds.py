@@ -258,3 +258,18 @@ def test_a_slowly_attracting_stiff_orbit_is_decided_by_where_its_far_release_com
     for p in clear:
         assert p.stability == "stable", (p.parameter, p.stability_method)
         assert "stiff orbit, released again" in p.stability_method and "response" not in p.stability_method
+
+
+def test_a_point_without_a_bracket_is_certified_at_its_root_and_keeps_the_correctors_note():
+    """A corrector that leaves no bracket (secant) costs its own evaluations plus the certificate's
+    three (the orbit at the root and releases below and above it); the point keeps the corrector's
+    note, lies on the branch and has its stability."""
+    plant = AmplitudePlant()
+    start = entered(plant)
+    pts, why = trace(plant, [start], -1, STEP, 0.1, 1.2, HALF_WIDTH, 10.0, make_corrector("secant"), max_points=3)
+    assert why == "max_points reached" and len(pts) == 3
+    for p in pts:
+        m = re.fullmatch(r"secant, (\d+) evaluations", p.note)
+        assert m and p.evaluations == int(m.group(1)) + 3, (p.note, p.evaluations)
+        assert p.stability == "unstable" and p.stability_method.startswith("release test on both sides")
+        assert abs(p.parameter - branch_mu(p.A1)) < 5e-4

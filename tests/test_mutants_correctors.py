@@ -467,6 +467,19 @@ def test_a_regression_root_above_every_settled_node_takes_the_brackets_upper_nod
     sol = RegressionCorrector().solve(svc, prob(1.0, 0.08))
     xs = [r.parameter for r in svc.seen]
     assert xs[:2] == [0.98, 1.02] and len(xs) == 4 and max(xs) < X0   # every node below the line's root
+    chord = 0.98 + 0.04 * (0.98 - X0) / ((0.98 - X0) - 0.05)                # the bracket's root
+    assert xs[2:] == pytest.approx([chord - 0.01, chord + 0.01], abs=1e-12)  # a half-width 0.02, nodes at -/+ h/2
     assert sol.value == pytest.approx(X0, abs=1e-6) and sol.A1 == pytest.approx(0.4, abs=1e-6)
     (xa, _), (xb, rb), w = sol.bracket
     assert xa == xb == 1.02 and rb is sol.released[1][1] and w == 0.5
+
+
+def test_the_shape_matched_correctors_hold_the_same_target_as_the_bracket():
+    """The unbiased correctors solve one zero problem (Phi on the mean radius of an orbit held by a
+    six-harmonic shape-matched target), so that their branches can be compared point by point
+    (tests/test_correctors_unbiased.py); the seed's and the release test's targets are one harmonic."""
+    from cbc_master.correctors import make_corrector
+
+    six = {name: make_corrector(name).harmonics for name in ("bracket", "secant", "harmonic", "release-harmonic")}
+    assert six == dict.fromkeys(six, 6)
+    assert make_corrector("seed").harmonics == make_corrector("release").harmonics == 0

@@ -240,6 +240,23 @@ def test_a_chain_in_a_worker_runs_on_that_workers_rig_with_the_rig_files_setting
     assert name == cfg.parameter and A1 > 0.1 and cost.evaluations == 1 and cost.sim_time > 0
 
 
+def test_a_workers_rig_opens_the_fmu_in_the_folder_the_master_unpacked_it_to(hopf_fmu, tmp_path, monkeypatch):
+    """The master unpacks the FMU once and hands the folder to its workers (none unpacks its own)."""
+    import shutil
+
+    from cbc_master import service
+
+    monkeypatch.setattr(service, "_WORKER", {})  # a fresh worker: no evaluator of an earlier test
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    unzip = shutil.copytree(extract_cached(hopf_fmu), tmp_path / "unpacked")
+
+    def chain(runner):
+        return str(runner.rig.fmu.unzip_dir)
+
+    used, _ = service._chain_in_worker(cfg, str(hopf_fmu), str(unzip), chain, ())
+    assert used == str(unzip)
+
+
 C_RIG = ROOT / "docs" / "examples" / "c_oscillator" / "c_oscillator.rig.toml"
 
 
@@ -326,6 +343,9 @@ def test_the_command_reference_has_a_section_and_every_option_of_each_command():
             if a.option_strings and "-h" not in a.option_strings:
                 assert f"| `{a.option_strings[0]}" in section, (name, a.option_strings)
     assert text.count("### `cbc-master ") == len(sub.choices) == 4
+    # and `cbc-master --help` says what the program is before it lists the commands
+    assert build_parser(rig_default="x").format_help().split("\n\n")[1] == \
+        "Control-based continuation of periodic orbits of a plant FMU"
 
 
 @pytest.mark.parametrize("call, slave_function", [("serialize_state", "serializeFMUstate"),
@@ -548,6 +568,29 @@ def test_a_drive_from_rest_is_pd_control_towards_a_target_running_with_time():
     for k, ((x, v), u) in enumerate(zip(states, rig.torques)):
         phi = -d.omega * k * cfg.dt
         expect = cfg.kp * (d.amplitude * math.cos(phi) - x) + cfg.kd * (d.omega * d.amplitude * math.sin(phi) - v)
+        assert u == pytest.approx(expect, rel=1e-12, abs=1e-12), k
+
+
+def test_once_the_plant_moves_the_drive_locks_onto_its_phase_and_stays_locked():
+    """From the first measurement at 1 % of the amplitude on, the torque is the phase-locked PD law
+    (control.PhaseLockedPD fed the measurements from then on), also when the motion later dips
+    below 1 % again: the time-running phase is only for the start from rest."""
+    from cbc_master.control import PhaseLockedPD
+
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    d = SimpleNamespace(amplitude=2.0, omega=5.0, duration=5 * cfg.dt)
+    states = [(0.0, 0.0), (1e-3, 0.05), (0.5, 1.0), (1e-3, 0.0), (0.3, -2.0)]  # moves at k = 2 (0.5 > 0.02)
+    rig = ScriptedRig(cfg, states)
+    ev = Evaluator.__new__(Evaluator)
+    ev.rig = rig
+    ev._drive(d)
+    locked = PhaseLockedPD(cfg.kp, cfg.kd, d.amplitude, 0.0, d.omega)
+    for k, ((x, v), u) in enumerate(zip(states, rig.torques)):
+        if k < 2:
+            phi = -d.omega * k * cfg.dt
+            expect = cfg.kp * (d.amplitude * math.cos(phi) - x) + cfg.kd * (d.omega * d.amplitude * math.sin(phi) - v)
+        else:
+            expect = locked.torque(x, v)[0]
         assert u == pytest.approx(expect, rel=1e-12, abs=1e-12), k
 
 

@@ -225,6 +225,9 @@ def test_a_root_outside_the_first_mesh_is_found_by_widening_then_resolved_at_the
     lo, hi = map(float, sol.note.removeprefix("mesh [").removesuffix("]").split(", "))
     assert hi - lo == pytest.approx(0.1, rel=1e-5) and lo < P_STAR < hi  # the original width, around the root
     assert svc.cost.evaluations == 7 * 3 + 7                             # 0.05, 0.1, 0.2, then the polish
+    # the polish's problem says it is one, so that its own solve never polishes again (recursion)
+    again = prob.recentred(0.3)
+    assert again.polished is True and again.at(0.3) == prob.at(0.3) and not prob.polished
     assert sol.corrector == "seed-surrogate" and sol.unsettled == 0
     assert len(sol.samples) == 28 and all(np.isfinite(y) for _, y in sol.samples)
     # on a line (pseudo-arclength) the unknown is the distance along the direction from the centre
