@@ -41,6 +41,14 @@ ever on a thread the mutant killed. The script also kills a test process whose p
 no CPU for 180 s, and re-tests it the same way; a fresh process that stalls too is a 'timeout' (killed,
 as mutmut counts its own timeouts: the mutant is detected, the run would never finish).
 
+mutmut's map misses tests that share a fixture: it maps a mutant to the tests during which its
+function ran, and a module-scoped fixture (a whole trace, a reference run) runs once, in the setup of
+the first test that uses it, so the module's other tests on that fixture never run against the
+mutant (session 8: `trace(... stiff or 0)` -> `stiff and 0` "survived" although the suite fails on it).
+So each of mutmut's survivors is re-tested in a fresh process on the tests of the same files that share
+a module-scoped fixture with its mapped ones (collected once, mutation-fixtures.json; verdicts in
+mutation-confirmed.json); the report gives the count before and after. The sample stays the same.
+
 Careful with --keep after editing tests: mutmut 3.10 then forgets the results of every mutant the
 changed tests reach, killed ones included, so a kept sample must be re-tested whole.
 
@@ -280,6 +288,80 @@ def generate_only(clone: Path) -> None:
 
 
 HUNG_FILE = "mutation-hung.json"   # mutants whose forked test process hung, and their fresh-process verdict
+CONFIRMED_FILE = "mutation-confirmed.json"  # mutmut's survivors re-tested with their fixture-sharing tests
+FIXTURE_PLUGIN = "mutation_fixture_map"  # written into the clone's mutants/, loaded by pytest -p
+
+_PLUGIN_SOURCE = '''"""Collect only: for each test, its module-scoped fixtures (benchmarks/mutation.py)."""
+import json
+import os
+
+
+def pytest_collection_modifyitems(session, config, items):
+    out = {}
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.items() if info is not None else ()
+        out[item.nodeid] = sorted(n for n, d in defs if d and str(d[-1].scope).split(".")[-1].lower() == "module")
+    with open(os.environ["MUTATION_FIXTURE_MAP"], "w") as f:
+        json.dump(out, f)
+'''
+
+
+def module_fixture_map(clone: Path) -> dict[str, list[str]]:
+    """test id -> its module-scoped fixtures, by collecting the selection in the clone (cached).
+
+    Why: mutmut maps a mutant to the tests during which its function ran, and a module-scoped
+    fixture runs once, in the setup of the first test that uses it: the other tests of the module
+    that assert on the same fixture (a whole trace, say) are never run against the mutant."""
+    cache = clone / "mutation-fixtures.json"
+    if cache.exists():
+        return json.loads(cache.read_text())
+    cfg = tomllib.loads((clone / "pyproject.toml").read_text())["tool"]["mutmut"]
+    (clone / "mutants" / f"{FIXTURE_PLUGIN}.py").write_text(_PLUGIN_SOURCE)
+    env = dict(env_for(clone), MUTATION_FIXTURE_MAP=str(cache))
+    subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", FIXTURE_PLUGIN,
+                    *cfg["pytest_add_cli_args"], *cfg["pytest_add_cli_args_test_selection"]],
+                   cwd=clone / "mutants", env=env, capture_output=True, text=True, check=True)
+    return json.loads(cache.read_text())
+
+
+def tests_for(name: str, stats: dict, fixtures: dict[str, list[str]]) -> tuple[list[str], list[str]]:
+    """(the tests mutmut maps to the mutant's function, the other tests of the same files that share a
+    module-scoped fixture with one of them), each fastest first."""
+    mapped = set(stats["tests_by_mangled_function_name"].get(name.rsplit("__mutmut_", 1)[0], []))
+    shared = {(t.split("::")[0], f) for t in mapped for f in fixtures.get(t, [])}
+    extra = {t for t, fs in fixtures.items() if t not in mapped and t in stats["duration_by_test"]
+             and any((t.split("::")[0], f) in shared for f in fs)}
+    order = lambda ts: sorted(ts, key=lambda t: stats["duration_by_test"].get(t, 0.0))  # noqa: E731
+    return order(mapped), order(extra)
+
+
+def confirm_survivors(clone: Path, res: dict[str, str], processes: int = 2) -> dict[str, str]:
+    """Re-test each of mutmut's survivors in a fresh process on the tests that share a module-scoped
+    fixture with its mapped ones (:func:`module_fixture_map`): 'killed' if one fails. `processes`
+    at once; kept in CONFIRMED_FILE (re-used for mutants already confirmed)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    path = clone / CONFIRMED_FILE
+    done = json.loads(path.read_text()) if path.exists() else {}
+    stats = json.loads((clone / "mutants" / "mutmut-stats.json").read_text())
+    fixtures = module_fixture_map(clone)
+    cfg = tomllib.loads((clone / "pyproject.toml").read_text())["tool"]["mutmut"]
+
+    def confirm(name: str) -> None:
+        _, extra = tests_for(name, stats, fixtures)
+        if extra:
+            env = dict(env_for(clone), MUTANT_UNDER_TEST=name)
+            verdict = run_guarded([sys.executable, "-m", "pytest", "-x", "-q", *cfg["pytest_add_cli_args"], *extra],
+                                  cwd=clone / "mutants", env=env)
+            print(f"  fixture-sharing tests ({len(extra)}): {verdict:8s} {name}", flush=True)
+        done[name] = verdict if extra else "survived"
+        path.write_text(json.dumps(done, indent=1, sort_keys=True))
+
+    with ThreadPoolExecutor(processes) as pool:
+        list(pool.map(confirm, sorted(n for n, st in res.items() if st == "survived" and n not in done)))
+    return done
+
 
 
 def process_table() -> dict[str, tuple[str, int, int, str]]:
@@ -351,10 +433,11 @@ def retest_in_fresh_processes(clone: Path, names: list[str]) -> dict[str, str]:
     (fastest first, -x): 'killed' if one fails, 'survived' if all pass, 'no tests' if none reach it."""
     cfg = tomllib.loads((clone / "pyproject.toml").read_text())["tool"]["mutmut"]
     stats = json.loads((clone / "mutants" / "mutmut-stats.json").read_text())
+    fixtures = module_fixture_map(clone) if names else {}
     verdicts = {}
     for name in names:
-        tests = sorted(stats["tests_by_mangled_function_name"].get(name.rsplit("__mutmut_", 1)[0], []),
-                       key=lambda t: stats["duration_by_test"].get(t, 0.0))
+        mapped, extra = tests_for(name, stats, fixtures)
+        tests = mapped + extra
         if not tests:
             verdicts[name] = "no tests"
             continue
@@ -427,6 +510,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant", action="store_true",
                     help=f"mutate the plant package ({PLANT}, fmu_src/{PLANT}) instead of cbc_master/, on its tests")
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--confirm", action="store_true",
+                    help="with --report-only: re-test the survivors on their fixture-sharing tests first")
     ap.add_argument("--sample", type=int, metavar="N",
                     help="test a uniform random sample of N mutants (see the docstring); with --report-only,"
                          " report the sample drawn by the last --sample run")
@@ -467,6 +552,16 @@ def main(argv: list[str] | None = None) -> int:
     res = results(clone)
     if (clone / HUNG_FILE).exists():  # mutmut says 'segfault' (killed) for these: the fresh process decides
         res.update({n: v for n, v in json.loads((clone / HUNG_FILE).read_text()).items() if n in res})
+    if args.sample:
+        res = {n: res.get(n, "not checked") for n in json.loads(sample_file.read_text())["sample"]}
+    raw = collections.Counter(res.values())
+    if not args.report_only or args.confirm:
+        print("\nmutmut's survivors on the tests that share their mapped tests' module-scoped fixtures:")
+        confirm_survivors(clone, res, args.max_children)
+    if (clone / CONFIRMED_FILE).exists():
+        res.update({n: v for n, v in json.loads((clone / CONFIRMED_FILE).read_text()).items() if n in res})
+        print(f"mutmut alone: {raw['survived']} survived; with the fixture-sharing tests: "
+              f"{sum(v == 'survived' for v in res.values())}")
     if args.sample:
         drawn = json.loads(sample_file.read_text())
         res = {n: res.get(n, "not checked") for n in drawn["sample"]}
