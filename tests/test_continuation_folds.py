@@ -181,7 +181,10 @@ def test_at_a_corner_the_trace_steps_the_parameter_back_and_solves_for_the_ampli
     mu = -0.2
     start = entered(plant, mu=mu)
     assert start.A1 == pytest.approx(math.sqrt(-mu), rel=5e-3)
+    n0 = len(plant.seen)
     pts, why, _, messages = traced(plant, start, +1, points_after_fold=2)
+    # every hold of the trace, the corner's amplitude problem included, has the corrector's target
+    assert {(r.harmonics, r.control) for r in plant.seen[n0:]} == {(6, True)}
     i = next(i for i, m in enumerate(messages) if m.startswith("turning point"))
     assert "retrying" in messages[i - 1]
     at = float(re.search(r"mu=(\S+)$", messages[i]).group(1))
