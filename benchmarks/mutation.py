@@ -137,6 +137,7 @@ TESTS = [
     "tests/test_noisy_rig.py",
     # the known-answer plant's sweep (reaches the fold bisection) and orbits; its whole traces are minutes
     "tests/test_cbc_known_answer.py::test_sweep_brackets_the_fold",
+    "tests/test_cbc_known_answer.py::test_each_sweep_point_carries_the_cost_of_its_own_runs",
     "tests/test_cbc_known_answer.py::test_unstable_orbits_match_shooting",
     # a whole trace through a fold (reaches the fold tip), C plant, tunable parameter: ~13 s
     "tests/test_cbc_c_oscillator.py::test_unstable_branch_and_fold_match_shooting[tunable]",

@@ -38,6 +38,15 @@ def test_stable_branch_matches_shooting(sweep):
         assert p.stability == "stable"
 
 
+def test_each_sweep_point_carries_the_cost_of_its_own_runs(sweep, cfg):
+    """A point's cost is what its open-loop runs took: at least one run, each at most the gate's
+    longest run (the sweep's points are the first entries of bifurcation.csv's cost columns)."""
+    max_time = cfg.openloop.gate[3]
+    for p in sweep.points:
+        assert p.evaluations >= 1 and isinstance(p.sim_time, float) and isinstance(p.wall_time, float)
+        assert 0.0 < p.sim_time <= p.evaluations * max_time * 1.05 and p.wall_time >= 0.0, p
+
+
 def test_sweep_brackets_the_fold(sweep):
     mu_fold = ref.fold()
     (alive, gone), = sweep.lost_between

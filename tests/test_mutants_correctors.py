@@ -483,3 +483,18 @@ def test_the_shape_matched_correctors_hold_the_same_target_as_the_bracket():
     six = {name: make_corrector(name).harmonics for name in ("bracket", "secant", "harmonic", "release-harmonic")}
     assert six == dict.fromkeys(six, 6)
     assert make_corrector("seed").harmonics == make_corrector("release").harmonics == 0
+
+
+def test_a_bracket_whose_line_cannot_be_fitted_states_no_error_instead_of_failing():
+    """The bracket's stated errors come from a line fit over its two nodes; where that fit has nothing
+    to work on (here the first harmonic A1 is not finite although the mean radius, Phi's measure,
+    is), the root is still the chord's and its errors are nan."""
+    class NoA1(LinearService):
+        def evaluate(self, requests):
+            out = super().evaluate(requests)
+            for r in out:
+                r.A1 = math.nan
+            return out
+
+    sol = BracketCorrector().solve(NoA1(), prob(1.1875, 0.5))
+    assert sol.value == ROOT_P and math.isnan(sol.value_err) and math.isnan(sol.A1_err)

@@ -349,7 +349,8 @@ def test_the_command_reference_has_a_section_and_every_option_of_each_command():
 
 
 @pytest.mark.parametrize("call, slave_function", [("serialize_state", "serializeFMUstate"),
-                                                  ("free_state", "freeFMUstate"), ("set_reals", "setReal")])
+                                                  ("free_state", "freeFMUstate"), ("set_reals", "setReal"),
+                                                  ("set_state", "setFMUstate"), ("get_state", "getFMUstate")])
 def test_a_failing_fmi_call_is_a_named_fmu_error(hopf_fmu, monkeypatch, call, slave_function):
     from fmpy.fmi1 import FMICallException
 
@@ -357,7 +358,8 @@ def test_a_failing_fmi_call_is_a_named_fmu_error(hopf_fmu, monkeypatch, call, sl
 
     with PlantFMU(hopf_fmu) as p:
         p.instantiate()
-        args = ([0], [1.0]) if call == "set_reals" else (p.get_state(),)
+        args = {"set_reals": ([0], [1.0]), "get_state": ()}[call] if call in ("set_reals", "get_state") \
+            else (p.get_state(),)
 
         def refuse(*a):
             raise FMICallException(f"fmi2{slave_function}", 3)
