@@ -84,8 +84,7 @@ analysis, CLI), on the tests that call it in-process (PLANT_TESTS: physics again
 linear analysis two ways, the FMU slave against the in-process plant, the FMI status rules), without
 the two slowest (PLANT_SLOW). mutmut 3 mutates only packages at the top of the tree, so the clone gets
 a copy of the package there; tests that run the plant in a subprocess or inside a built FMU do not run
-the mutant (the CLI's range checks are tested both ways, so those mutants may survive here and be
-killed by the whole suite).
+the mutant (the CLI is tested in-process for that reason).
 """
 from __future__ import annotations
 
@@ -158,10 +157,7 @@ PLANT_TESTS = [
     "tests/test_fmu.py",          # the slave (shimmy_tyrecaster_slave) drives the plant in-process
     "tests/test_fmu_status.py",
 ]
-PLANT_SLOW = [  # 20-30 s each before mutmut's trampolines slow the kernel's inner loop
-    "tests/test_plant_sliding_merge.py::test_fold_is_converged_in_the_step_and_independent_of_the_split",
-    "tests/test_plant_dynamics.py::test_nonlinear_model_decays_below_and_grows_above_v_cr[0.97-False]",
-]
+PLANT_SLOW: list[str] = []  # (the slowest, the fold's convergence, 31 s, is the only test of tyre_caster.fold)
 SURVIVOR_TESTS = "tests/test_mutation_survivors.py"  # tests written against the survivors of the first run
 MUTANT_TESTS = "tests/test_mutants_*.py"  # per-module tests written against later survivors (all of them, sorted)
 

@@ -1,10 +1,13 @@
 """Dynamics: linear stability by two methods, nonlinear decay/growth, bistability, convergence, steps."""
+import json
 import math
+import re
 
 import numpy as np
 import pytest
 
 from tyre_caster import ParameterError, TyreCasterPlant, TyreParameters
+from tyre_caster.parameters import DAMPING_OPTIONS
 from tyre_caster.linear import characteristic_function, critical_speed, spectral_abscissa
 from tyre_caster.simulate import simulate
 
@@ -42,9 +45,12 @@ def test_nonlinear_model_decays_below_and_grows_above_v_cr(v_cr, factor, grows):
     assert not np.any(run.data["full_sliding"])
 
 
-def test_nonlinear_growth_rate_matches_linear_rate(v_cr):
-    """Small-amplitude envelope growth at 1.03 V_cr equals Re(lambda) of the linear model."""
-    p = P.with_(V=1.03 * v_cr.V_cr)
+@pytest.mark.parametrize("damping", DAMPING_OPTIONS)
+def test_nonlinear_growth_rate_matches_linear_rate(damping):
+    """Small-amplitude envelope growth at 1.03 V_cr equals Re(lambda) of the linear model, for every
+    relaxation-zone damping option (the nonlinear kernel implements each one on its own)."""
+    p = P.with_(damping=damping)
+    p = p.with_(V=1.03 * critical_speed(p).V_cr)
     lam = spectral_abscissa(p)
     run = simulate(p, T=6.0, psi0=1e-5)
     per = run.periods
@@ -113,6 +119,30 @@ def test_variable_steps_match_constant_steps_within_integration_error():
     assert err_mixed < 3 * err_const + 1e-6
 
 
+def test_communication_steps_far_below_the_internal_step_keep_the_delay_history():
+    """Steps of a quarter of the internal step need more history nodes over the delay window than
+    the buffer first holds, so it grows: the run is the same as with whole internal steps, within
+    their integration error (not a crash, not a truncated delay)."""
+    p = P.with_(V=1.6)
+    h, T = p.step, 0.6
+
+    def run(dt):
+        pl = TyreCasterPlant(p, Omega0=18.0)
+        cap = pl._s.H.shape[1]
+        ts, ps = [], []
+        while pl.time < T - 1e-12:
+            pl.step(dt)
+            ts.append(pl.time)
+            ps.append(pl.psi)
+        return np.array(ts), np.array(ps), cap, pl._s.H.shape[1]
+
+    t_c, psi_c, _, _ = run(h)
+    t_q, psi_q, cap, grown = run(h / 4)
+    assert grown > cap                        # the growth path was taken
+    err = np.max(np.abs(np.interp(t_c, t_q, psi_q) - psi_c))
+    assert err < 0.02 * np.max(np.abs(psi_c))  # h is the integration step the model is converged at
+
+
 @pytest.mark.parametrize("name, value", [("V", 0.0), ("V", -1.0), ("a", 0.0), ("k", -1.0), ("sigma", 0.0),
                                          ("J_A", 0.0), ("F_z", -600.0), ("mu", 0.0), ("mu_0", 0.5),
                                          ("b", -0.1), ("b_t", -1.0), ("V", float("nan")),
@@ -141,6 +171,51 @@ def test_cli_options_are_checked_before_any_work(args, option, tmp_path, monkeyp
     assert not (tmp_path / "x.csv").exists()
 
 
+def test_cli_range_messages_say_whether_the_lower_bound_is_allowed(tmp_path, monkeypatch, capsys):
+    from tyre_caster.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["critical-speed", "--V-min", "0"]) == 2
+    assert "option --V-min=0.0 out of range: (0, 30]" in capsys.readouterr().err      # open: V > 0
+    assert main(["simulate", "--V", "1.5", "--T", "1", "--dt", "1e-7", "--out", "x.csv"]) == 2
+    assert "option --dt=1e-07 out of range: [1e-06, 1]" in capsys.readouterr().err     # closed: dt >= 1e-6
+
+
+def test_cli_critical_speed_is_the_linear_analysis(capsys):
+    """`tyre-caster critical-speed --json` (the study's critical_command) prints the first loss of
+    stability of the linear analysis with its frequency; text output names every boundary; a range
+    without one is exit status 1 with a message, not an empty answer."""
+    from tyre_caster.cli import main
+    from tyre_caster.linear import critical_speeds
+
+    assert main(["critical-speed", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    first = next(c for c in critical_speeds(P, V_min=0.2, V_max=12.0) if c.loses_stability)
+    assert doc["V_cr"] == pytest.approx(first.V_cr, rel=1e-12) and doc["omega"] == pytest.approx(first.omega, rel=1e-12)
+    assert doc["frequency_Hz"] == pytest.approx(first.omega / (2 * math.pi), rel=1e-12)
+    assert doc["damping_option"] == "material" and doc["boundaries"][0]["V_cr"] == pytest.approx(first.V_cr)
+    assert main(["--damping", "edge", "critical-speed"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("damping option: edge\n") and "rectilinear motion loses stability" in text
+    assert main(["critical-speed", "--V-min", "0.2", "--V-max", "0.5"]) == 1
+    assert "no loss of stability in [0.2, 0.5] m/s" in capsys.readouterr().err
+
+
+def test_cli_simulate_writes_the_run_and_reports_its_last_period(tmp_path, capsys):
+    """The initial angle reaches the plant as a number, the CSV holds the run, and the summary's
+    frequency is the last period's omega / 2 pi."""
+    from tyre_caster.cli import main
+
+    out = tmp_path / "run.csv"
+    assert main(["simulate", "--V", "2.2", "--T", "3", "--psi0", "0.02", "--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    run = simulate(P.with_(V=2.2), 3.0, psi0=0.02)
+    f = re.search(r"frequency (\S+) Hz", said).group(1)
+    assert float(f) == pytest.approx(run.periods.omega[-1] / (2 * math.pi), abs=1e-4)
+    data = np.genfromtxt(out, delimiter=",", names=True)
+    assert data["psi"][0] == pytest.approx(0.02, rel=1e-6) and data["t"][-1] == pytest.approx(run.t[-1])
+
+
 def test_bad_step_and_input_are_rejected():
     pl = TyreCasterPlant(P)
     with pytest.raises(ParameterError, match="dt"):
@@ -149,3 +224,20 @@ def test_bad_step_and_input_are_rejected():
         pl.step(0.01, M_ctrl=float("nan"))
     with pytest.raises(ParameterError, match="psi0"):
         TyreCasterPlant(P, psi0=float("nan"))
+
+
+def test_periods_start_at_the_rates_upward_zero_crossings_interpolated_between_samples():
+    """psi = off + A sin(w t + ph), sampled coarsely: each period starts where Omega = dpsi/dt
+    crosses zero upwards (w t + ph = 3 pi / 2 mod 2 pi, interpolated between the samples), lasts
+    2 pi / w, and has the sine's amplitude and offset (within the sampling of its extremes)."""
+    from tyre_caster.simulate import per_period
+
+    A, off, w, ph, dt = 0.3, 0.05, 7.0, 0.4, 0.01
+    t = np.arange(0.0, 5.0, dt)
+    per = per_period(t, off + A * np.sin(w * t + ph), A * w * np.cos(w * t + ph))
+    k = np.arange(len(per.t_start))
+    first = (1.5 * np.pi - ph) / w
+    assert len(k) >= 4
+    assert per.t_start == pytest.approx(first + k * 2 * np.pi / w, abs=(w * dt) ** 2 * dt)  # linear interpolation
+    assert per.omega == pytest.approx(w, rel=1e-4)
+    assert per.amplitude == pytest.approx(A, rel=(w * dt) ** 2) and per.offset == pytest.approx(off, abs=A * (w * dt) ** 2)
