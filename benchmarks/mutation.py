@@ -81,8 +81,7 @@ test, minutes per run). Mutating them adds ~1800 mutants the fast subset cannot 
 
 The plant (--plant): the same on the plant package ``fmu_src/tyre_caster`` (physics, kernel, linear
 analysis, CLI), on the tests that call it in-process (PLANT_TESTS: physics against closed forms, the
-linear analysis two ways, the FMU slave against the in-process plant, the FMI status rules), without
-the two slowest (PLANT_SLOW). mutmut 3 mutates only packages at the top of the tree, so the clone gets
+linear analysis two ways, the FMU slave against the in-process plant, the FMI status rules). mutmut 3 mutates only packages at the top of the tree, so the clone gets
 a copy of the package there; tests that run the plant in a subprocess or inside a built FMU do not run
 the mutant (the CLI is tested in-process for that reason).
 """
