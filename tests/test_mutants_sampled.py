@@ -838,3 +838,25 @@ def test_a_journaled_sweep_is_taken_with_its_cost_and_one_from_before_costs_were
         assert [p.parameter for p in points] == [1.5] and lost == [(1.4, 1.5)] and failure is None
         assert said == ["open-loop sweep: taken from the journal"]
         assert got == (Cost(7, 42.5, restarts=2) if cost else Cost())
+
+
+def test_closing_a_sweep_beside_the_trace_waits_for_its_thread(monkeypatch):
+    """The sweep's thread uses the service; the service may close only once the thread has ended, so
+    close() returns after it (and the sweep sees that the trace is over: all workers are its own)."""
+    import threading
+    import time
+
+    from cbc_master import run
+
+    seen = {}
+
+    def slow_sweep(service, journal, progress, capacity):
+        time.sleep(0.3)
+        seen["ended"], seen["after"] = True, capacity()
+        return [], [], None, None
+
+    monkeypatch.setattr(run, "run_sweep", slow_sweep)
+    beside = run._SweepBeside(SimpleNamespace(pool_workers=2), None, lambda m: None)
+    beside.close()
+    assert seen == {"ended": True, "after": 2}
+    assert not any(t.name.startswith("open-loop-sweep") for t in threading.enumerate())

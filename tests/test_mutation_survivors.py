@@ -413,9 +413,11 @@ def test_resuming_a_finished_trace_replays_it_with_the_same_numbers_and_costs(tr
     work = tmp_path / "again"
     shutil.copytree(out, work)
     n_evals = (work / "journal.jsonl").read_text().count('"kind": "eval"')
+    said = []
     again = run_trace(RigConfig.from_toml(rig), RigConfig.from_toml(rig).fmu, work, resume=True,
-                      progress=lambda m: None)
+                      progress=said.append)
     assert branch_numbers(work) == branch_numbers(out)
+    assert "open-loop sweep: taken from the journal" in said  # the finished sweep's journal entry, not a re-run
     for k in ("status", "evaluations", "sim_time", "restarts", "stop_reasons", "corrector"):
         assert again[k] == meta[k], k
     assert (work / "journal.jsonl").read_text().count('"kind": "eval"') == n_evals  # nothing recomputed
