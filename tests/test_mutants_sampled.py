@@ -434,6 +434,13 @@ def test_a_window_gives_the_control_error_and_its_standard_error_period_by_perio
     assert r.control_error == pytest.approx(sum(delta) / 6)
     assert r.control_error_sem == pytest.approx(mean_sem(delta)) and math.isfinite(r.control_error_sem)
     assert r.A1_sem == pytest.approx(mean_sem([p.A1 for p in window]))
+    # a proportional-only or derivative-only controller still reads the error; without gains there is none
+    for kp, kd in ((3.0, 0.0), (0.0, 0.5)):
+        rig.cfg.kp, rig.cfg.kd = kp, kd
+        one = [(kp * p.u_psi + kd * p.omega * p.u_rate) / (kp * kp + (kd * p.omega) ** 2) for p in window]
+        assert _result(rig, SimpleNamespace(periods=window), verdict).control_error == pytest.approx(sum(one) / 6)
+    rig.cfg.kp = rig.cfg.kd = 0.0
+    assert math.isnan(_result(rig, SimpleNamespace(periods=window), verdict).control_error)
 
 
 def test_a_run_without_a_whole_period_gives_numbers_not_none():
