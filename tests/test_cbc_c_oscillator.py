@@ -21,20 +21,24 @@ def traced(request, c_oscillator_fmus, tmp_path_factory):
     cfg = RigConfig.from_toml(RIG)
     assert check_rig(cfg, PlantFMU(fmu)) == []
     out = tmp_path_factory.mktemp(f"cosc-{request.param}")
-    run_trace(cfg, fmu, out, progress=lambda m: None)
-    return request.param, json.loads((out / "branch.json").read_text())
+    said = []
+    run_trace(cfg, fmu, out, progress=said.append)
+    return request.param, json.loads((out / "branch.json").read_text()), said
 
 
 def test_the_parameter_path_is_the_one_the_fmu_allows(traced):
-    kind, doc = traced
+    kind, doc, said = traced
     meta = doc["meta"]
     assert meta["corrector"] == "bracket"  # the default: unbiased
     assert meta["parameter_path"].startswith(kind)
     assert (meta["restarts"] > 0) == (kind == "fixed")
+    # a fixed parameter's run says how many instances it made; a tunable one has nothing to say
+    fixed = [m for m in said if m.startswith("fixed parameter: ")]
+    assert fixed == ([f"fixed parameter: {meta['restarts']} new FMU instances"] if kind == "fixed" else [])
 
 
 def test_stable_branch_matches_shooting(traced):
-    _, doc = traced
+    _, doc, _ = traced
     stable = [p for p in doc["points"] if p["branch"] == "stable-openloop"]
     assert len(stable) >= 10
     for p in spread(stable, 6):
@@ -44,7 +48,7 @@ def test_stable_branch_matches_shooting(traced):
 
 
 def test_unstable_branch_and_fold_match_shooting(traced):
-    _, doc = traced
+    _, doc, _ = traced
     cbc = sorted((p for p in doc["points"] if p["branch"] == "cbc"), key=lambda p: p["seq"])
     i_fold = min(range(len(cbc)), key=lambda i: cbc[i]["parameter"])
     unstable = cbc[: i_fold]  # from the Hopf end up to (not including) the fold point

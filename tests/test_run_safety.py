@@ -241,6 +241,21 @@ def test_the_progress_names_the_branch_start_with_its_orbit_and_label(ref):
     rig, out, _ = ref
     p0 = next(p for p in json.loads((out / "branch.json").read_text())["points"] if p["note"].startswith("branch start"))
     assert f"branch start: mu={p0['parameter']:.5g} A1={p0['A1']:.5g} ({p0['stability']})" in REF_PROGRESS
+    assert not any(m.startswith("fixed parameter") for m in REF_PROGRESS)  # tunable: no new instances
+
+
+def test_the_cbc_points_are_numbered_along_the_branch_from_its_start(ref):
+    """seq: 0 at the branch start, -1, -2, ... down towards the Hopf point, 1, 2, ... up, in the order
+    each trace found them (what the plots and the noise study sort the branch by)."""
+    _, out, _ = ref
+    doc = json.loads((out / "branch.json").read_text())
+    cbc = [p for p in doc["points"] if p["branch"] == "cbc"]
+    starts = [p for p in cbc if p["note"].startswith("branch start")]
+    assert [p["seq"] for p in starts] == [0]
+    down = [p["seq"] for p in cbc if p["seq"] < 0]
+    up = [p["seq"] for p in cbc if p["seq"] > 0]
+    assert down == list(range(-1, -len(down) - 1, -1)) and up == list(range(1, len(up) + 1))
+    assert len(down) >= 1 and len(up) >= 1 and len(down) + len(up) + 1 == len(cbc)
 
 
 def test_the_rig_files_continuation_settings_reach_both_traces(hopf_fmu, tmp_path, monkeypatch):
