@@ -867,3 +867,15 @@ def test_closing_a_sweep_beside_the_trace_waits_for_its_thread(monkeypatch):
     beside.close()
     assert seen == {"ended": True, "after": 2}
     assert not any(t.name.startswith("open-loop-sweep") for t in threading.enumerate())
+
+
+def test_kicks_at_the_ends_of_the_sweep_start_chains_despite_rounding_of_the_grid():
+    """A kick at down_to or up_to is put on the grid start + k step, which rounding can put just
+    outside [down_to, up_to] (0.3 - 0.1 = 0.19999999999999998): it still starts a chain there."""
+    from cbc_master.continuation import sweep_chains
+
+    assert 0.3 - 1 * 0.1 < 0.2 and 0.1 + 2 * 0.1 > 0.3   # the rounding this is about
+    down = sweep_chains(0.3, 0.1, 0.2, 0.5, kicks=(0.2,))
+    up = sweep_chains(0.1, 0.1, 0.0, 0.3, kicks=(0.3,))
+    assert sorted((c.direction, round(c.kick_at, 9)) for c in down) == [(-1, 0.2), (-1, 0.3), (1, 0.3)]
+    assert sorted((c.direction, round(c.kick_at, 9)) for c in up) == [(-1, 0.1), (1, 0.1), (1, 0.3)]
