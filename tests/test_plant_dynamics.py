@@ -29,6 +29,12 @@ def test_critical_speed_two_independent_methods_agree(damping):
     assert 1.7 < a.V_cr < 2.1  # the seed: "V ~ 1.9 m/s"
 
 
+def test_an_unknown_method_of_the_linear_analysis_is_refused_by_name():
+    for bad in (None, "Spectral", ""):
+        with pytest.raises(ValueError, match="method="):
+            critical_speed(P, method=bad)
+
+
 def test_spectral_discretisation_is_converged_and_matches_characteristic_roots(v_cr):
     p = P.with_(V=1.5)
     lam = spectral_abscissa(p, 40)
@@ -224,6 +230,20 @@ def test_bad_step_and_input_are_rejected():
         pl.step(0.01, M_ctrl=float("nan"))
     with pytest.raises(ParameterError, match="psi0"):
         TyreCasterPlant(P, psi0=float("nan"))
+    for dt in (0.0, -0.1, 2.0):   # an output interval in (0, T]
+        with pytest.raises(ParameterError, match="dt"):
+            simulate(P, 1.0, dt=dt)
+
+
+def test_cli_help_names_the_program_and_its_commands(capsys):
+    from tyre_caster.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith("usage: tyre-caster ") and "linear stability boundary of the rectilinear motion" in text
+    assert "open-loop run from an initial yaw angle/rate" in text
 
 
 def test_periods_start_at_the_rates_upward_zero_crossings_interpolated_between_samples():

@@ -176,6 +176,10 @@ def _refine_with_characteristic(p: TyreParameters, V0: float, w0: float) -> tupl
     return float(sol[1]), float(abs(sol[0]))
 
 
+#: how a boundary found on the spectral abscissa is finished: as it is, or refined on D(i omega) = 0
+METHODS = ("characteristic", "spectral")
+
+
 def critical_speeds(p: TyreParameters | None = None, V_min: float = 0.2, V_max: float = 12.0,
                     n_scan: int = 240, method: str = "characteristic") -> list[StabilityBoundary]:
     """All stability boundaries in [V_min, V_max], lowest first.
@@ -183,6 +187,8 @@ def critical_speeds(p: TyreParameters | None = None, V_min: float = 0.2, V_max: 
     The spectral abscissa is scanned on a geometric V grid; each sign change is located by brentq
     on the spectral abscissa (method="spectral") or refined by the characteristic function.
     """
+    if method not in METHODS:
+        raise ValueError(f"method={method!r}: must be one of {METHODS}")
     p = p or TyreParameters()
     Vs = np.geomspace(V_min, V_max, n_scan)
     re = [spectral_abscissa(p.with_(V=V)).real for V in Vs]
