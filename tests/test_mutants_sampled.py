@@ -879,3 +879,18 @@ def test_kicks_at_the_ends_of_the_sweep_start_chains_despite_rounding_of_the_gri
     up = sweep_chains(0.1, 0.1, 0.0, 0.3, kicks=(0.3,))
     assert sorted((c.direction, round(c.kick_at, 9)) for c in down) == [(-1, 0.2), (-1, 0.3), (1, 0.3)]
     assert sorted((c.direction, round(c.kick_at, 9)) for c in up) == [(-1, 0.1), (1, 0.1), (1, 0.3)]
+
+
+def test_a_broken_worker_pool_is_replaced_for_the_next_service(monkeypatch):
+    """A pool whose worker died is broken for good (every submit raises): the next service gets a new
+    pool of the same size, a healthy one is shared."""
+    from cbc_master import service
+
+    broken = SimpleNamespace(_broken="A process in the process pool was terminated abruptly")
+    monkeypatch.setattr(service, "_POOLS", {2: broken})
+    fresh = service._shared_pool(2)
+    try:
+        assert fresh is not broken and service._POOLS[2] is fresh and not fresh._broken
+        assert service._shared_pool(2) is fresh
+    finally:
+        fresh.shutdown(wait=True)
