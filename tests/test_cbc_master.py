@@ -189,17 +189,28 @@ def test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed(tyre_fmu,
 
 
 def test_dask_cluster_gives_the_same_results_as_serial(hopf_fmu):
+    """Both kinds of work a cluster takes: batches of evaluations, and the open-loop sweep's chains
+    (state-dependent runs, each on one worker's instance), with the same numbers and costs as serial."""
     distributed = pytest.importorskip("distributed", reason="optional extra: pip install 'shimmy-cbc[cluster]'")
+    from cbc_master.continuation import open_loop_sweep
+
     cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
     reqs = [EvalRequest(-0.5, a, 0.0, 6.5) for a in (0.4, 0.5, 0.6)]
+
+    def work(service):
+        sweep = open_loop_sweep(service, -0.5, 0.05, -0.6, -0.4, 0.05, bisect=0, kicks=(-0.4,))
+        return service.evaluate(reqs), sweep, service.cost
+
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True) as cluster:
         d = EvaluationService(cfg, hopf_fmu, None, scheduler=cluster.scheduler_address)
-        on_cluster = d.evaluate(reqs)
+        on_cluster, sweep_d, cost_d = work(d)
         d.close()
     s = EvaluationService(cfg, hopf_fmu, None)
-    serial = s.evaluate(reqs)
+    serial, sweep_s, cost_s = work(s)
     s.close()
     assert [r.A1 for r in on_cluster] == [r.A1 for r in serial]
+    assert [(p.parameter, p.A1) for p in sweep_d.points] == [(p.parameter, p.A1) for p in sweep_s.points]
+    assert len(sweep_s.points) == 5 and (cost_d.evaluations, cost_d.sim_time) == (cost_s.evaluations, cost_s.sim_time)
 
 
 def test_separatrix_runs_end_once_decided_with_the_same_outcome(hopf_fmu, tmp_path):
