@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from tyre_caster import ParameterError, TyreCasterPlant, TyreParameters
+from tyre_caster import ParameterError, PlantError, TyreCasterPlant, TyreParameters
 from tyre_caster.parameters import DAMPING_OPTIONS
 from tyre_caster.linear import characteristic_function, critical_speed, spectral_abscissa
 from tyre_caster.simulate import simulate
@@ -233,6 +233,32 @@ def test_bad_step_and_input_are_rejected():
     for dt in (0.0, -0.1, 2.0):   # an output interval in (0, T]
         with pytest.raises(ParameterError, match="dt"):
             simulate(P, 1.0, dt=dt)
+
+
+def test_a_plant_state_through_json_continues_exactly_where_it_was_taken():
+    """PlantState.to_dict / from_dict (the FMU's serialised state): the state taken mid-run, written as
+    JSON and read back into a new plant, continues bit for bit like the uninterrupted run."""
+    from tyre_caster.plant import PlantState
+
+    def steps(pl, n):
+        return [(pl.step(0.01, M_ctrl=0.2 * (k % 3)), pl.psi, pl.Omega)[1:] for k in range(n)]
+
+    a = TyreCasterPlant(P.with_(V=1.5), Omega0=8.0)
+    steps(a, 37)
+    text = json.dumps(a.get_state().to_dict())
+    rest = steps(a, 40)
+    b = TyreCasterPlant(P.with_(V=1.5))
+    b.set_state(PlantState.from_dict(json.loads(text)))
+    assert steps(b, 40) == rest and b.time == a.time
+
+
+def test_a_plant_that_leaves_its_domain_stops_with_the_reason_in_words():
+    pl = TyreCasterPlant(P.with_(V=1.5))
+    with pytest.raises(PlantError, match=r"plant stopped at t=\S+ s: material flow through the patch is not monotone"):
+        for _ in range(200):
+            pl.step(0.01, M_ctrl=2000.0)   # a torque no tyre holds: |psi| grows past the model's domain
+    with pytest.raises(ParameterError, match=r"^parameter t0=inf must be a finite number"):
+        TyreCasterPlant(P, t0=math.inf)
 
 
 def test_cli_help_names_the_program_and_its_commands(capsys):
