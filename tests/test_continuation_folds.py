@@ -269,8 +269,11 @@ def test_a_point_without_a_bracket_is_certified_at_its_root_and_keeps_the_correc
     note, lies on the branch and has its stability."""
     plant = AmplitudePlant()
     start = entered(plant)
+    n0 = len(plant.seen)
     pts, why = trace(plant, [start], -1, STEP, 0.1, 1.2, HALF_WIDTH, 10.0, make_corrector("secant"), max_points=3)
     assert why == "max_points reached" and len(pts) == 3
+    # every hold, the certificate's included, starts warm from the last point's orbit (its anchor)
+    assert all(r.anchor is not None and r.anchor.duration == 10.0 for r in plant.seen[n0:])
     for p in pts:
         m = re.fullmatch(r"secant, (\d+) evaluations", p.note)
         assert m and p.evaluations == int(m.group(1)) + 3, (p.note, p.evaluations)

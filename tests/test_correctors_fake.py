@@ -168,6 +168,10 @@ def test_the_rig_files_options_reach_the_regression_corrector():
     corr = make_corrector("regression", c)
     assert (corr.harmonics, corr.zero_problem, corr.uncertainty_target) == (4, "control", 0.002)
     assert make_corrector("regression").harmonics == Continuation.model_fields["target_harmonics"].default
+    # without a rig file, the corrector's own defaults are the rig file's documented ones
+    d = make_corrector("regression")
+    for name in ("uncertainty_target", "zero_problem"):
+        assert getattr(d, name) == Continuation.model_fields[name].default, name
 
 
 def test_the_regression_root_lies_between_the_nodes_it_reports_as_its_bracket():
