@@ -492,9 +492,8 @@ def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, a
     tp, tA = float(t[0]), float(t[1])
     h = min(max(offset, floor * ds), 1.0 * ds)
     last = history[-1]
-    reach = max(2.0 * ds, 1.5 * h)
     return Problem("line", float(pred[0]) * sp, float(pred[1]) * sA, 0.5 * ds, last.A0, last.omega, anchor,
-                   (-reach, reach), K, direction=(-tA * sp, tp * sA), offset=h)
+                   (-2.0 * ds, 2.0 * ds), K, direction=(-tA * sp, tp * sA), offset=h)
 
 
 def _geometric_offset(history: list[PointRecord], sp: float, sA: float, delta: float) -> float:

@@ -66,7 +66,9 @@ def test_the_descent_follows_the_branch_down_to_A1_min_with_its_exponents(descen
 
 
 def test_the_ascent_turns_at_the_fold_once_places_its_tip_and_stops_past_it(ascent):
-    _, pts, why, _, messages = ascent
+    _, pts, why, requests, messages = ascent
+    # every hold, the fold tip's included, starts warm from the last point's orbit (its anchor)
+    assert all(r.anchor is not None for reqs in requests for r in reqs)
     tips = [i for i, p in enumerate(pts) if p.note.startswith("fold tip")]
     assert len(tips) == 1 and sum("the parameter turned" in m for m in messages) == 1
     tip = pts[tips[0]]
