@@ -894,3 +894,21 @@ def test_a_broken_worker_pool_is_replaced_for_the_next_service(monkeypatch):
         assert service._shared_pool(2) is fresh
     finally:
         fresh.shutdown(wait=True)
+
+
+def test_start_workers_warms_the_pool_the_service_will_use_once(monkeypatch, hopf_fmu):
+    """The pre-start submits one warm-up per worker to the shared pool of the run's size (the one the
+    service then takes), once per pool, rig and FMU; serial runs (workers <= 1) start nothing."""
+    from cbc_master import service
+
+    asked, submitted = [], []
+    pool = SimpleNamespace(submit=lambda fn, *a: submitted.append((fn, a)))
+    monkeypatch.setattr(service, "_shared_pool", lambda n: asked.append(n) or pool)
+    monkeypatch.setattr(service, "_WARMED", set())
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    service.start_workers(cfg, hopf_fmu, 1)
+    assert asked == [] and submitted == []
+    service.start_workers(cfg, hopf_fmu, 2)
+    service.start_workers(cfg, hopf_fmu, 2)   # again (reproduce, then its trace): nothing more
+    assert asked == [2, 2] and [fn for fn, _ in submitted] == [service._warm_worker] * 2
+    assert all(a[0] is cfg and a[1] == str(hopf_fmu) for _, a in submitted)
