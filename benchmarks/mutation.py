@@ -328,7 +328,14 @@ def tests_for(name: str, stats: dict, fixtures: dict[str, list[str]]) -> tuple[l
     shared = {(t.split("::")[0], f) for t in mapped for f in fixtures.get(t, [])}
     extra = {t for t, fs in fixtures.items() if t not in mapped and t in stats["duration_by_test"]
              and any((t.split("::")[0], f) in shared for f in fs)}
-    order = lambda ts: sorted(ts, key=lambda t: stats["duration_by_test"].get(t, 0.0))  # noqa: E731
+    # file by file (a module's fixtures are made once, not again each time another module's test ran
+    # between two of its own), the fastest file first, the fastest test first within it
+    def order(ts):
+        files = {}
+        for t in ts:
+            f = t.split("::")[0]
+            files[f] = files.get(f, 0.0) + stats["duration_by_test"].get(t, 0.0)
+        return sorted(ts, key=lambda t: (files[t.split("::")[0]], t.split("::")[0], stats["duration_by_test"].get(t, 0.0)))
     return order(mapped), order(extra)
 
 

@@ -38,6 +38,7 @@ def ref(hopf_fmu, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ref")
     rig = small_rig(tmp, hopf_fmu)
     t0 = time.perf_counter()
+    REF_PROGRESS.clear()  # this run's lines only, also when the fixture is made again (tests run out of order)
     run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp / "ref", progress=REF_PROGRESS.append)
     return rig, tmp / "ref", time.perf_counter() - t0
 
