@@ -912,3 +912,22 @@ def test_start_workers_warms_the_pool_the_service_will_use_once(monkeypatch, hop
     service.start_workers(cfg, hopf_fmu, 2)   # again (reproduce, then its trace): nothing more
     assert asked == [2, 2] and [fn for fn, _ in submitted] == [service._warm_worker] * 2
     assert all(a[0] is cfg and a[1] == str(hopf_fmu) for _, a in submitted)
+
+
+def test_a_boolean_record_reads_its_value_while_it_is_true(tyre_fmu):
+    """The record's Booleans are read apart from its Reals: checked at a moment of full sliding (the
+    flag is 1), where a Boolean left out of the reading would show as 0."""
+    cfg = RigConfig.from_toml(TYRE_RIG)
+    rig = Rig(cfg, str(tyre_fmu), str(extract_cached(tyre_fmu)))
+    try:
+        rig.cold_start(1.3, {"Omega0": 18.0})   # the seed's large kick: full sliding within the first swings
+        for _ in range(2000):
+            rig.step(0.0)
+            if rig.fmu.get("full_sliding"):
+                break
+        assert rig.fmu.get("full_sliding")
+        got = dict(zip(rig.record_names, rig.record()))
+        assert got["full_sliding"] == 1.0
+        assert got["F_tyre"] == float(rig.fmu.get("F_tyre"))
+    finally:
+        rig.close()
