@@ -123,6 +123,27 @@ def test_ripple_needs_a_tunable_parameter_and_is_refused_by_name(c_oscillator_fm
     assert not [p for p in check_rig(cfg, PlantFMU(c_oscillator_fmus["tunable"])) if "parameter_ripple" in p]
 
 
+def test_a_parameter_ripple_moves_the_tunable_parameter_every_step(c_oscillator_fmus):
+    """[emulator] parameter_ripple (a belt speed that is not quite constant): each step sets the plant's
+    tunable parameter to the nominal value times 1 + ripple noise, of about the stated relative size."""
+    import tomllib
+
+    from conftest import C_EXAMPLE
+
+    doc = tomllib.loads((C_EXAMPLE / "c_oscillator.rig.toml").read_text())
+    cfg = RigConfig.from_dict({**doc, "emulator": {"parameter_ripple": 0.05, "seed": 3}})
+    rig = Rig(cfg, str(c_oscillator_fmus["tunable"]))
+    try:
+        rig.cold_start(cfg.continuation.start, {})
+        seen = []
+        for _ in range(200):
+            rig.step(0.0)
+            seen.append(rig.fmu.get(cfg.parameter) / rig.value - 1.0)
+        assert len(set(seen)) > 100 and 0.01 < float(np.std(seen)) < 0.1
+    finally:
+        rig.close()
+
+
 def point(seq, p, A, sA=0.0, sp=0.0, branch="cbc"):
     return PointRecord(branch, "x", p, A, A, 0.0, 1.0, A, "unstable", "", math.nan, math.nan, math.nan, math.nan,
                        0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, True, 1, 1.0, 1.0, seq=seq, A1_err=sA, parameter_err=sp)
