@@ -34,7 +34,7 @@ rig, journal, service), with 0 s of CPU. mutmut's limit is on CPU seconds, so it
 ever; killed, mutmut records it as 'segfault', i.e. killed, which it is not. So this script kills a
 test process that has used under a CPU second after 45 s and started nothing, re-tests each such
 mutant in a fresh pytest process (no fork; MUTANT_UNDER_TEST set before Python starts, so worker
-processes run the mutant too) on the tests mutmut maps to its function, and reports that verdict
+processes run the mutant too) on the tests mutmut maps to its function and their fixture-sharing ones, and reports that verdict
 (--keep keeps the earlier ones, in mutation-hung.json of the clone). Of the 20: 7 killed, 13 survived.
 A second kind (session 7: two ``run_chains`` mutants): the test computes for a while, then waits for
 ever on a thread the mutant killed. The script also kills a test process whose process tree has used
@@ -354,17 +354,15 @@ def confirm_survivors(clone: Path, res: dict[str, str], processes: int = 2) -> d
     def confirm(name: str) -> None:
         _, extra = tests_for(name, stats, fixtures)
         if extra:
-            env = dict(env_for(clone), MUTANT_UNDER_TEST=name)
-            verdict = run_guarded([sys.executable, "-m", "pytest", "-x", "-q", *cfg["pytest_add_cli_args"], *extra],
-                                  cwd=clone / "mutants", env=env)
-            print(f"  fixture-sharing tests ({len(extra)}): {verdict:8s} {name}", flush=True)
-        done[name] = verdict if extra else "survived"
+            done[name] = run_mutant(clone, cfg, name, extra)
+            print(f"  fixture-sharing tests ({len(extra)}): {done[name]:8s} {name}", flush=True)
+        else:
+            done[name] = "survived"
         path.write_text(json.dumps(done, indent=1, sort_keys=True))
 
     with ThreadPoolExecutor(processes) as pool:
         list(pool.map(confirm, sorted(n for n, st in res.items() if st == "survived" and n not in done)))
     return done
-
 
 
 def process_table() -> dict[str, tuple[str, int, int, str]]:
@@ -432,8 +430,9 @@ def kill_hung_children(run: subprocess.Popen, idle_after: float = 45.0, stall_af
 
 
 def retest_in_fresh_processes(clone: Path, names: list[str]) -> dict[str, str]:
-    """Each mutant in a fresh pytest process (no fork), on the tests mutmut maps to its function
-    (fastest first, -x): 'killed' if one fails, 'survived' if all pass, 'no tests' if none reach it."""
+    """Each mutant in a fresh pytest process (no fork), on the tests mutmut maps to its function and
+    those that share their module-scoped fixtures (:func:`tests_for`, -x): 'killed' if one fails,
+    'survived' if all pass, 'no tests' if none reach it."""
     cfg = tomllib.loads((clone / "pyproject.toml").read_text())["tool"]["mutmut"]
     stats = json.loads((clone / "mutants" / "mutmut-stats.json").read_text())
     fixtures = module_fixture_map(clone) if names else {}
@@ -444,11 +443,16 @@ def retest_in_fresh_processes(clone: Path, names: list[str]) -> dict[str, str]:
         if not tests:
             verdicts[name] = "no tests"
             continue
-        env = dict(env_for(clone), MUTANT_UNDER_TEST=name)
-        verdicts[name] = run_guarded([sys.executable, "-m", "pytest", "-x", "-q", *cfg["pytest_add_cli_args"],
-                                      *tests], cwd=clone / "mutants", env=env)
+        verdicts[name] = run_mutant(clone, cfg, name, tests)
         print(f"  fresh process: {verdicts[name]:8s} {name}", flush=True)
     return verdicts
+
+
+def run_mutant(clone: Path, cfg: dict, name: str, tests: list[str]) -> str:
+    """One mutant's `tests` in a fresh pytest process in the clone (-x; MUTANT_UNDER_TEST set before
+    Python starts, so worker processes run the mutant too), guarded by :func:`run_guarded`."""
+    return run_guarded([sys.executable, "-m", "pytest", "-x", "-q", *cfg["pytest_add_cli_args"], *tests],
+                       cwd=clone / "mutants", env=dict(env_for(clone), MUTANT_UNDER_TEST=name))
 
 
 def run_guarded(cmd: list[str], cwd: Path, env: dict[str, str], stall_after: float = 180.0,
