@@ -495,7 +495,6 @@ class RegressionCorrector(BracketCorrector):
         nodes = list(sol.released)
         phi = self._phi_of(problem)
         lo_b, hi_b = problem.bounds
-        fit = None
         while True:
             near = [(x, r) for x, r in nodes if abs(x - sol.value) <= 3 * h]
             fit = fit_root(near, phi, self.sem)

@@ -6,6 +6,7 @@ patched), so what it journals, replays and counts is known exactly; the FMU boun
 independent integration of the example plant's equation (scipy) and the FMI contract.
 """
 import math
+import os
 from dataclasses import asdict
 from pathlib import Path
 
@@ -486,3 +487,63 @@ def test_a_journal_line_with_bytes_that_are_not_utf8_is_read_with_replacements(t
     j = Journal(path, "resume")
     assert j.entries[0] == {"kind": "point", "note": "\ufffd"} and set(j.evals) == {"k"} and j.problems == []
     j.close()
+
+
+# ---- the workers' parent watchdog (runs in worker processes: mutmut cannot see the kill -9 tests) ---
+class FakeProcess:
+    """What service._watch_parent sees of `os`: a parent pid we set, and an _exit that records its
+    code and ends the watchdog thread (never the test process)."""
+
+    def __init__(self, ppid: int):
+        import threading
+
+        self.ppid, self.codes, self.exited = ppid, [], threading.Event()
+
+    def getppid(self) -> int:
+        return self.ppid
+
+    def getpid(self) -> int:
+        return os.getpid()
+
+    def _exit(self, code: int) -> None:
+        self.codes.append(code)
+        self.exited.set()
+        raise SystemExit(code)
+
+
+@pytest.fixture
+def watchdog(monkeypatch):
+    """Start service._watch_parent(7) against a FakeProcess; afterwards the parent 'dies' so the
+    thread ends before the real `os` is back (else it would end the test process)."""
+    import threading
+
+    from cbc_master import service
+
+    fake = FakeProcess(7)
+    monkeypatch.setattr(service, "os", fake)
+    before = {t.ident for t in threading.enumerate()}
+    service._watch_parent(7)
+    fake.threads = [t for t in threading.enumerate() if t.ident not in before]
+    yield fake
+    fake.ppid = 1
+    for t in fake.threads:
+        t.join(5)
+    assert not any(t.is_alive() for t in fake.threads)
+
+
+ignores_the_watchdogs_exit = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+
+
+@ignores_the_watchdogs_exit
+def test_a_worker_whose_parent_lives_keeps_running_in_a_daemon_thread(watchdog):
+    assert [t.name for t in watchdog.threads] == ["parent-watchdog"]
+    assert watchdog.threads[0].daemon  # never holds the worker process open
+    assert not watchdog.exited.wait(1.2) and watchdog.codes == []
+    assert watchdog.threads[0].is_alive()
+
+
+@ignores_the_watchdogs_exit
+def test_a_worker_whose_parent_changed_exits_within_a_second_with_a_failure_status(watchdog):
+    watchdog.ppid = 1  # re-parented: the master died
+    assert watchdog.exited.wait(1.5), "the watchdog did not end the worker"
+    assert watchdog.codes == [1]
