@@ -186,3 +186,106 @@ def test_the_regression_root_lies_between_the_nodes_it_reports_as_its_bracket():
         assert xa <= sol.value < xb and 0.0 <= w <= 1.0 and ra.settled and rb.settled
         xs = sorted(x for x, _ in sol.released)
         assert xa == max(x for x in xs if x <= sol.value) and xb == min(x for x in xs if x > sol.value)
+
+
+# ---- the paths a good guess never takes ------------------------------------------------------------
+@dataclass
+class PatchyService(FakeService):
+    """The fake whose holds do not settle where `unsettled(p, n)` says so (n: evaluations so far):
+    a region of the parameter the controller cannot hold, or a rig that stops holding at all."""
+
+    unsettled: object = None
+
+    def evaluate(self, requests):
+        out = []
+        for req in requests:
+            r = super().evaluate([req])[0]
+            if self.unsettled(req.parameter, self.cost.evaluations):
+                r.settled = False
+            out.append(r)
+        return out
+
+
+def test_a_mesh_without_enough_settled_nodes_widens_then_polishes_around_the_root():
+    """seed corrector (7 nodes, cubic, widen x2): nothing settles above p = 1.38, so the first mesh
+    [1.35, 1.45] has 2 settled nodes (< 4 for a cubic); the widened [1.30, 1.50] holds the root, and
+    it is solved again on a mesh of the first width around it."""
+    svc = PatchyService(unsettled=lambda p, n: p > 1.38)
+    sol = make_corrector("seed").solve(svc, problem("parameter", 1.40))
+    assert sol is not None and abs(sol.value - P_STAR) < 1e-9
+    assert svc.cost.evaluations == 3 * 7           # first mesh, widened mesh, polish
+    first, widened, polish = (svc.seen[7 * i:7 * i + 7] for i in range(3))
+    assert [r.parameter for r in first][0] == pytest.approx(1.35) and widened[0].parameter == pytest.approx(1.30)
+    assert min(r.parameter for r in polish) == pytest.approx(sol.value - 0.05, abs=1e-6)  # centred on the root
+    assert sol.unsettled == sum(r.parameter > 1.38 for r in svc.seen)
+
+
+def test_a_widened_root_stands_when_its_polish_finds_nothing():
+    """The rig stops settling after the widened mesh: the polish around its root gives no root, so the
+    widened mesh's own root is returned, with that mesh's interval in its note (not silently dropped)."""
+    svc = PatchyService(unsettled=lambda p, n: p > 1.38 or n > 14)
+    sol = make_corrector("seed").solve(svc, problem("parameter", 1.40))
+    assert sol is not None and sol.note == "mesh [1.3, 1.5]"
+    assert abs(sol.value - P_STAR) < 1e-3          # a cubic over the wide mesh: close, not polished
+    assert svc.cost.evaluations > 21                # the polish was tried (and widened) before giving up
+
+
+@pytest.fixture
+def outliers():
+    """The fake with a stated noise and a gross error on every evaluation after the bracket's two:
+    the regression's extra nodes lie far off the line through the bracket."""
+
+    @dataclass
+    class Outliers(FakeService):
+        def evaluate(self, requests):
+            out = super().evaluate(requests)
+            for r in out:
+                r.A1_sem = r.R_sem = 0.01
+                if self.cost.evaluations > 2:
+                    r.A1 -= 1.0
+                    r.R_mean -= 1.0
+            return out
+
+    return Outliers(k=1.0, c=0.0)
+
+
+def test_a_regression_line_swamped_by_outliers_keeps_the_brackets_root(outliers):
+    from cbc_master.correctors import RegressionCorrector
+
+    sol = RegressionCorrector(uncertainty_target=1e-6).solve(outliers, problem("parameter", 1.301))  # straddles P*
+    assert sol is not None and sol.value == pytest.approx(P_STAR, abs=1e-12)  # linear Phi: the bracket is exact
+    assert sol.note.startswith("bracket, 2 evaluations")  # says it is the bracket's root, not a regression
+    assert math.isnan(sol.A1)                              # no fitted A1 claimed
+    assert outliers.cost.evaluations == 4 and len(sol.released) == 4  # the extra nodes are kept as released
+
+
+def test_a_regression_root_still_too_uncertain_after_its_node_budget_is_refused():
+    """Stated noise 0.5 on A1 ~ 0.4: after max_nodes evaluations the root's A1 error is still above
+    give_up (10 %) of A1: no solution rather than an amplitude that is mostly noise."""
+    from cbc_master.correctors import RegressionCorrector
+
+    @dataclass
+    class Hopeless(FakeService):
+        def evaluate(self, requests):
+            out = super().evaluate(requests)
+            for r in out:
+                r.A1_sem = r.R_sem = 0.5
+            return out
+
+    svc = Hopeless()
+    assert RegressionCorrector().solve(svc, problem("parameter", 1.32)) is None
+    # the bracket (3 evaluations here: a secant step), then extra pairs until another would pass max_nodes
+    assert 3 < svc.cost.evaluations <= RegressionCorrector().max_nodes < svc.cost.evaluations + 2
+    # the same noise stated ten times smaller is accepted, at the same root
+    svc = FakeService()
+    sol = RegressionCorrector().solve(svc, problem("parameter", 1.32))
+    assert sol is not None and abs(sol.value - P_STAR) < 1e-3
+
+
+def test_unknown_corrector_names_and_zero_problems_are_refused_by_name():
+    from cbc_master.correctors import RegressionCorrector
+
+    with pytest.raises(ValueError, match=r"corrector 'mesh' not one of \['bracket'"):
+        make_corrector("mesh")
+    with pytest.raises(ValueError, match="zero_problem='radius': must be 'amplitude' or 'control'"):
+        RegressionCorrector(zero_problem="radius")

@@ -382,6 +382,9 @@ def test_the_parabola_root_is_the_one_nearest_the_linear_root_or_the_linear_root
     g = lambda x: x * x + 1.0  # noqa: E731
     a, b, c = (0.0, None, g(0.0)), (1.0, None, g(1.0)), (0.5, None, g(0.5))
     assert _parabola_root([a, b, c], a, b, 0.4) == 0.4
+    # no third sample: the linear root (a parabola needs three)
+    a, b = (0.0, None, f(0.0)), (1.0, None, f(1.0))
+    assert _parabola_root([a, b], a, b, 0.65) == 0.65
 
 
 def test_the_branch_slope_through_three_points_is_the_parabolas_tangent():
