@@ -281,3 +281,55 @@ def test_a_point_without_a_bracket_is_certified_at_its_root_and_keeps_the_correc
         assert m and p.evaluations == int(m.group(1)) + 3, (p.note, p.evaluations)
         assert p.stability == "unstable" and p.stability_method.startswith("release test on both sides")
         assert abs(p.parameter - branch_mu(p.A1)) < 5e-4
+
+
+class Failing:
+    """The bracket corrector until `fails(problem, calls)` says the rig stops finding roots: then None
+    for that problem (what a corrector returns when Phi keeps its sign or the root is refused)."""
+
+    def __init__(self, fails):
+        self.inner, self.fails, self.problems = make_corrector("bracket"), fails, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def solve(self, service, problem):
+        self.problems.append(problem)
+        return None if self.fails(problem, len(self.problems)) else self.inner.solve(service, problem)
+
+
+def test_a_trace_that_stops_finding_roots_halves_its_step_twice_tries_the_corner_then_says_where():
+    plant = AmplitudePlant()
+    start = entered(plant)
+    corr = Failing(lambda prob, n: n > 3)
+    messages = []
+    pts, why = trace(plant, [start], -1, STEP, 0.1, 1.2, HALF_WIDTH, 10.0, corr, progress=messages.append)
+    assert len(pts) == 3 and all(abs(p.parameter - branch_mu(p.A1)) < 5e-4 for p in pts)  # kept, unchanged
+    tried = corr.problems[3:]
+    assert [p.unknown for p in tried] == ["line", "line", "line", "amplitude"]
+    last = pts[-1]  # each line's predicted point lies 1, 1/2, 1/4 of the first one's scaled step from it
+    steps = [math.hypot((q[0] - last.parameter) / HALF_WIDTH, (q[1] - last.A1_target) / STEP)
+             for q in (p.at(p.centre) for p in tried[:3])]
+    assert steps == pytest.approx([steps[0], steps[0] / 2, steps[0] / 4], rel=1e-4)  # (a parabola: not exactly)
+    assert [m for m in messages if m.startswith("no root at step")] == [
+        "no root at step length 1; retrying at 0.5", "no root at step length 0.5; retrying at 0.25"]
+    corner = tried[3]  # the descent's parameter rises: one half-width back down
+    assert corner.parameter == pytest.approx(pts[-1].parameter - HALF_WIDTH)
+    p_pred, A_pred = tried[2].at(tried[2].centre)
+    assert why == f"no root near mu={p_pred:.5g}, A1_target={A_pred:.5g}"
+
+
+def test_a_fold_tip_without_a_root_is_left_out_and_the_trace_goes_on_past_the_fold():
+    plant = AmplitudePlant()
+    start = entered(plant)
+    corr = Failing(lambda prob, n: prob.unknown == "parameter" and n > 1)  # only the fold tip's problem
+    messages = []
+    pts, why = trace(plant, [start], +1, STEP, 0.1, 1.2, HALF_WIDTH, 10.0, corr, progress=messages.append,
+                     points_after_fold=3)
+    assert sum(m.startswith("the parameter turned") for m in messages) == 1
+    assert "fold tip: no root between the two points where the parameter turned" in messages
+    assert not any(p.note.startswith("fold tip") for p in pts)
+    turned = next(i for i, p in enumerate(pts) if i >= 2 and (p.parameter - pts[i - 1].parameter)
+                  * (pts[i - 1].parameter - pts[i - 2].parameter) < 0)
+    assert why == "3 points past the fold" and len(pts) == turned + 1 + 3  # the turned point, then 3
+    assert all(abs(p.parameter - branch_mu(p.A1)) < 5e-4 for p in pts)

@@ -395,6 +395,12 @@ def test_the_branch_slope_through_three_points_is_the_parabolas_tangent():
     assert slope == pytest.approx(4.0) and err == pytest.approx(abs(4.0 - 3.5))  # tangent 2p; secant 3.5
     slope, err = _branch_slope([pt(1.5)], 2.0, 4.0)
     assert slope == pytest.approx(3.5) and err == pytest.approx(0.25 * 3.5)
+    # no history: flat, of unknown error; a vertical step (same parameter): infinite both
+    assert _branch_slope([], 2.0, 4.0) == (0.0, math.inf)
+    assert _branch_slope([pt(2.0)], 2.0, 4.5) == (math.inf, math.inf)
+    # two earlier points at one parameter (a vertical piece): no parabola, the secant with its own size as error
+    assert _branch_slope([pt(1.5), pt(1.5)], 2.0, 4.0) == pytest.approx((3.5, 3.5))
+    assert _branch_slope([SimpleNamespace(parameter=2.0, A1=4.0), pt(1.5)], 2.0, 4.0) == pytest.approx((3.5, 3.5))
 
 
 def test_a_point_certified_at_its_root_names_its_corrector():
