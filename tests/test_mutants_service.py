@@ -547,3 +547,37 @@ def test_a_worker_whose_parent_changed_exits_within_a_second_with_a_failure_stat
     watchdog.ppid = 1  # re-parented: the master died
     assert watchdog.exited.wait(1.5), "the watchdog did not end the worker"
     assert watchdog.codes == [1]
+
+
+# ---- a kept series (the orbit figures' data; only the whole-paper study reads it otherwise) ----------
+def test_a_kept_series_is_the_measured_window_column_by_column(hopf_fmu):
+    import numpy as np
+
+    cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
+    service = EvaluationService(cfg, hopf_fmu, None)
+    try:
+        plain, kept = service.evaluate([EvalRequest(-0.5, 0.6, 0.0, 6.5),
+                                        EvalRequest(-0.5, 0.6, 0.0, 6.5, keep_series=True)])
+    finally:
+        service.close()
+    assert plain.settled and kept.settled and plain.series is None
+    S = {k: np.array(v) for k, v in kept.series.items()}
+    assert list(S) == ["t", "angle", "rate", "control", "target", "plant_torque"]  # no [signals] record
+    t = S["t"]
+    assert np.allclose(np.diff(t), cfg.dt, rtol=1e-6)  # every communication step of the window
+    # the window is the measurement's: `periods` of them at the measured frequency
+    assert t[-1] - t[0] == pytest.approx(cfg.measure.window * 2 * math.pi / kept.omega, rel=0.05)
+    assert S["angle"].max() == pytest.approx(kept.peak, rel=1e-3)
+    # rate is the angle's derivative
+    amp = 0.6 * kept.omega
+    assert np.max(np.abs(np.gradient(S["angle"], t) - S["rate"])[2:-2]) < 1e-3 * amp
+    # the target and the control are control.py's phase-locked PD law at the measured state, written
+    # in polar form (its module docstring): target A0 + A1 (x - A0) / R, u = kp (target - x) + kd v (A1 / R - 1),
+    # R the polar radius about (A0, 0) at the measured frequency (the hold's fixed point)
+    x, v = S["angle"], S["rate"]
+    R = np.hypot(x - kept.A0, v / kept.omega)
+    assert np.max(np.abs(S["target"] - (kept.A0 + 0.6 * (x - kept.A0) / R))) < 1e-4 * 0.6
+    law = cfg.kp * (S["target"] - x) + cfg.kd * v * (0.6 / R - 1.0)
+    assert np.max(np.abs(law - S["control"])) < 1e-4 * np.max(np.abs(S["control"]))
+    assert math.sqrt(float(np.mean(S["control"] ** 2))) == pytest.approx(kept.u_rms, rel=0.01)
+    assert np.isnan(S["plant_torque"]).all()  # the example rig declares no plant torque
