@@ -6,7 +6,7 @@ import sys
 import zipfile
 from pathlib import Path
 
-from .fmu import PlantFMU
+from .fmu import PlantFMU, UnusableFMUError, check_usable
 from .rig import RigConfig, RigError, check_rig
 from .rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR
 from .fmu import FMUStepError
@@ -45,6 +45,7 @@ def _fmu_path(args, cfg: RigConfig) -> str:
     with zipfile.ZipFile(p) as z:
         if "modelDescription.xml" not in z.namelist():
             raise RigError([f"FMU {p}: has no modelDescription.xml"])
+    check_usable(p)  # FMI 2.0 co-simulation with a binary for here, or UnusableFMUError before any work
     return path
 
 
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study}[args.cmd](args)
-    except RigError as e:
+    except (RigError, UnusableFMUError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (TraceFailed, FMUStepError) as e:

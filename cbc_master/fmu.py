@@ -13,10 +13,11 @@ import hashlib
 import itertools
 import os
 import weakref
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from fmpy import extract, read_model_description
+from fmpy import extract, platform, read_model_description, sharedLibraryExtension
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
@@ -80,6 +81,52 @@ class FMUStepError(RuntimeError):
         self.log = list(log)
 
 
+class UnusableFMUError(ValueError):
+    """An FMU this master cannot drive, named before any work is done: not FMI 2.0 co-simulation,
+    a model description that does not parse or validate, or no binary for this platform."""
+
+
+DRIVES = "this master drives FMI 2.0 co-simulation FMUs"
+
+
+def read_description(fmu_path: str | Path):
+    """The FMU's model description, refused with the reason unless it is a valid FMI 2.0
+    co-simulation description. Why here: an FMU from another tool may be FMI 1.0 or 3.0, model
+    exchange only, or malformed; fmpy's own exception (lxml's, a schema report) is no message."""
+    try:
+        md = read_model_description(str(fmu_path))
+    except Exception as e:  # fmpy's ValidationError, lxml's XMLSyntaxError, ...: whatever the file makes it raise
+        lines = [x.strip() for x in str(e).strip().splitlines() if x.strip()] or [type(e).__name__]
+        raise UnusableFMUError(f"FMU {fmu_path}: modelDescription.xml is not a valid FMI model description: "
+                               + " ".join(lines[:4]) + (" ..." if len(lines) > 4 else "")) from e
+    if md.fmiVersion != "2.0":
+        raise UnusableFMUError(f"FMU {fmu_path}: FMI {md.fmiVersion}; {DRIVES}")
+    if md.coSimulation is None:
+        raise UnusableFMUError(f"FMU {fmu_path}: model exchange only (no <CoSimulation>); {DRIVES}")
+    return md
+
+
+def check_binary(fmu_path: str | Path, model_identifier: str) -> None:
+    """Refuse an FMU without a shared library for this platform (a Windows-only FMU here), naming the
+    platforms it has, before an instance is attempted (fmpy would raise a bare Exception then)."""
+    lib = f"binaries/{platform}/{model_identifier}{sharedLibraryExtension}"
+    with zipfile.ZipFile(fmu_path) as z:
+        names = z.namelist()
+    if lib not in names:
+        has = sorted({n.split("/")[1] for n in names if n.startswith("binaries/") and n.count("/") >= 2})
+        sources = " (only sources/: build its binary for this platform first)" if any(
+            n.startswith("sources/") for n in names) and not has else ""
+        raise UnusableFMUError(f"FMU {fmu_path}: no binary for {platform} ({lib}); "
+                               f"it has {', '.join(has) if has else 'no binaries'}{sources}")
+
+
+def check_usable(fmu_path: str | Path):
+    """The model description of an FMU this master can drive (read_description, check_binary)."""
+    md = read_description(fmu_path)
+    check_binary(fmu_path, md.coSimulation.modelIdentifier)
+    return md
+
+
 def extract_cached(fmu_path: str | Path, cache_root: str | Path | None = None) -> Path:
     """Extract an FMU once into a folder keyed by its content hash.
 
@@ -119,9 +166,7 @@ class PlantFMU:
         self.instance_name = f"{self.instance_name}#{next(_IDS)}"
         self.log: list[str] = _LOGS.setdefault(self.instance_name, [])
         self.path = Path(self.path)
-        self.md = read_model_description(str(self.path))
-        if self.md.coSimulation is None:
-            raise ValueError(f"{self.path}: not a co-simulation FMU")
+        self.md = check_usable(self.path)
         self.variables = {v.name: v for v in self.md.modelVariables}
         cs = self.md.coSimulation
         self.capabilities = Capabilities(bool(cs.canGetAndSetFMUstate), bool(cs.canSerializeFMUstate),

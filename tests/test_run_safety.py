@@ -151,6 +151,67 @@ def test_bad_paths_are_named_errors(ref, tmp_path):
         assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
 
 
+ME_ONLY = """<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="2.0" modelName="m" guid="{8c4e810f-3df3-4a00-8276-176fa3c9f000}">
+  <ModelExchange modelIdentifier="m"/>
+  <ModelVariables>
+    <ScalarVariable name="x" valueReference="0" causality="output" variability="continuous" initial="exact"><Real start="0"/></ScalarVariable>
+  </ModelVariables>
+  <ModelStructure><Outputs><Unknown index="1"/></Outputs></ModelStructure>
+</fmiModelDescription>"""
+CO_SIMULATION = ME_ONLY.replace("<ModelExchange", "<CoSimulation")
+FMI3 = """<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="3.0" modelName="m" instantiationToken="{8c4e810f-3df3-4a00-8276-176fa3c9f000}">
+  <CoSimulation modelIdentifier="m"/>
+  <ModelVariables>
+    <Float64 name="time" valueReference="1" causality="independent" variability="continuous"/>
+    <Float64 name="x" valueReference="0" causality="output" variability="continuous" initial="exact" start="0"/>
+  </ModelVariables>
+  <ModelStructure><Output valueReference="0"/></ModelStructure>
+</fmiModelDescription>"""
+
+
+def foreign_fmu(path: Path, description: str, *entries: str) -> Path:
+    """An FMU-shaped zip: a model description and empty files at `entries`."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("modelDescription.xml", description)
+        for name in entries:
+            z.writestr(name, b"")
+    return path
+
+
+def test_fmus_this_master_cannot_drive_are_refused_by_name_before_any_work(ref, tmp_path, capsys):
+    """FMUs from elsewhere: model exchange only, FMI 3.0, a malformed description, binaries for other
+    platforms only, sources only. `check` and `trace` say what is wrong (exit 2, no traceback) and
+    `trace` makes no output folder."""
+    from cbc_master import cli as cli_module
+    from cbc_master.fmu import PlantFMU, UnusableFMUError
+
+    rig, _, _ = ref
+    cases = [(foreign_fmu(tmp_path / "me.fmu", ME_ONLY), "model exchange only (no <CoSimulation>); "
+              "this master drives FMI 2.0 co-simulation FMUs"),
+             (foreign_fmu(tmp_path / "v3.fmu", FMI3, "binaries/linux64/m.so"), "FMI 3.0; this master drives"),
+             (foreign_fmu(tmp_path / "bad.fmu", CO_SIMULATION[:180]),
+              "modelDescription.xml is not a valid FMI model description: "),
+             (foreign_fmu(tmp_path / "win.fmu", CO_SIMULATION, "binaries/win64/m.dll", "binaries/darwin64/m.dylib"),
+              "no binary for linux64 (binaries/linux64/m.so); it has darwin64, win64"),
+             (foreign_fmu(tmp_path / "src.fmu", CO_SIMULATION, "sources/m.c"),
+              "it has no binaries (only sources/: build its binary for this platform first)")]
+    for fmu, words in cases:
+        for args in (["check", "--rig", str(rig), "--fmu", str(fmu)],
+                     ["trace", "--rig", str(rig), "--fmu", str(fmu), "--out", str(tmp_path / "o")]):
+            assert cli_module.main(args) == 2, args
+            err = capsys.readouterr().err
+            assert err.startswith(f"error: FMU {fmu}: ") and words in err, err
+        assert not (tmp_path / "o").exists()
+        with pytest.raises(UnusableFMUError, match=words.replace("(", r"\(").replace(")", r"\)")):
+            PlantFMU(fmu)
+    r = cli("check", "--rig", rig, "--fmu", tmp_path / "me.fmu")  # the same from the command line
+    assert r.returncode == 2 and "model exchange only" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_workers_die_with_their_parent(ref, tmp_path):
     rig, _, _ = ref
     p = subprocess.Popen([sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(rig), "--out",
