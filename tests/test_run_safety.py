@@ -343,6 +343,35 @@ def test_the_rig_files_continuation_settings_reach_both_traces(hopf_fmu, tmp_pat
         assert kw["parameter_window"] == (cfg.openloop.down_to, cfg.openloop.up_to)
 
 
+def test_a_start_beyond_the_fold_fails_naming_it_and_keeps_the_whole_sweep(hopf_fmu, tmp_path):
+    """continuation.start on the sweep's grid but past the fold (the example plant's is at mu = -0.99916 by
+    shooting): the sweep finds the stable branch and the fold, the kick at the start dies out, so the
+    run fails (exit 3 from the CLI) with the reason, and branch.json keeps every sweep point."""
+    import hopf_reference
+
+    text = small_rig(tmp_path, hopf_fmu).read_text().replace("down_to = -0.6", "down_to = -1.2")
+    text = text.replace("start = -0.5\nA1_step", "start = -1.2\nA1_step")
+    rig = tmp_path / "beyond.toml"
+    rig.write_text(text)
+    with pytest.raises(TraceFailed) as e:
+        run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o", progress=lambda m: None)
+    assert str(e.value).startswith("the unstable branch could not be entered: no stable orbit at mu=-1.2 to "
+                                   "start from: no stable cycle at mu=-1.2 from the kick")
+    assert str(e.value).endswith(f"(the stable branch is in {tmp_path / 'o' / 'branch.json'})")
+    doc = json.loads((tmp_path / "o" / "branch.json").read_text())
+    meta = doc["meta"]
+    assert meta["status"] == "failed" and meta["error"] == f"TraceFailed: {e.value}"
+    assert meta["stop_reasons"]["start"].startswith("no stable orbit at mu=-1.2")
+    (alive, gone), = meta["fold_bracket_open_loop"]
+    assert gone < hopf_reference.fold() < alive and alive - gone < 0.01
+    pts = doc["points"]
+    assert pts and {p["branch"] for p in pts} == {"stable-openloop"}
+    assert min(p["parameter"] for p in pts) == alive and max(p["parameter"] for p in pts) == pytest.approx(-0.45)
+    from cbc_master import cli as cli_module
+
+    assert cli_module.main(["trace", "--rig", str(rig), "--out", str(tmp_path / "o2")]) == 3
+
+
 def test_a_trace_that_raises_keeps_the_finished_sweep_in_branch_json(hopf_fmu, tmp_path, monkeypatch):
     """A failure inside the continuation (here: the trace raises) ends the run with status "failed",
     the error by type, and what was finished (the open-loop sweep, the branch start), never an empty branch."""
