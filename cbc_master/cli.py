@@ -12,6 +12,7 @@ from .rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR
 from .fmu import FMUStepError
 from .journal import JournalError
 from .run import TraceFailed
+from .service import ServiceSetupError
 
 
 def default_rig() -> str:
@@ -165,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study}[args.cmd](args)
-    except (RigError, UnusableFMUError) as e:
+    except (RigError, UnusableFMUError, ServiceSetupError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (TraceFailed, FMUStepError) as e:

@@ -24,6 +24,11 @@ from .rig import Rig, RigConfig
 _WORKER: dict = {}
 
 
+class ServiceSetupError(RuntimeError):
+    """What would run the evaluations cannot be had (no Dask, no scheduler at the address, a pool
+    for an FMU without state snapshots): an option to change, named before any evaluation."""
+
+
 def _evaluator(cfg: RigConfig, fmu_path: str, unzip_dir: str | None) -> Evaluator:
     key = (fmu_path, repr(cfg))
     ev = _WORKER.get(key)
@@ -181,12 +186,18 @@ class EvaluationService:
             try:
                 from dask.distributed import Client
             except ImportError as e:
-                raise RuntimeError("--scheduler needs the optional dependency: pip install 'shimmy-cbc[cluster]'") from e
-            self._client = Client(scheduler)
+                raise ServiceSetupError("--scheduler needs the optional dependency: "
+                                        "pip install 'shimmy-cbc[cluster]'") from e
+            try:
+                self._client = Client(scheduler)
+            except (OSError, ValueError, TypeError) as e:  # unreachable, timed out, not an address
+                raise ServiceSetupError(f"--scheduler {scheduler}: no Dask scheduler there ({e}); start one "
+                                        "(dask scheduler) and give its address, or run without --scheduler") from e
         elif workers > 1:
             if not self._local.rig.supports_snapshots:
-                raise RuntimeError("parallel evaluation needs an FMU with state snapshots (canGetAndSetFMUstate); "
-                                   "without them evaluations run on from each other and depend on their order")
+                raise ServiceSetupError("parallel evaluation needs an FMU with state snapshots (canGetAndSetFMUstate); "
+                                        "without them evaluations run on from each other and depend on their "
+                                        "order: run with --workers 1")
             self._pool = _shared_pool(workers)
             self._workers = workers
 

@@ -581,3 +581,30 @@ def test_a_kept_series_is_the_measured_window_column_by_column(hopf_fmu):
     assert np.max(np.abs(law - S["control"])) < 1e-4 * np.max(np.abs(S["control"]))
     assert math.sqrt(float(np.mean(S["control"] ** 2))) == pytest.approx(kept.u_rms, rel=0.01)
     assert np.isnan(S["plant_torque"]).all()  # the example rig declares no plant torque
+
+
+# ---- what runs the evaluations, refused by name before any evaluation ------------------------------
+def test_evaluation_setups_that_cannot_be_had_are_named_option_errors(hopf_fmu, tmp_path, monkeypatch, capsys):
+    """No Dask for --scheduler, an address with no scheduler, a pool for an FMU without state snapshots:
+    each a ServiceSetupError naming the option and what to do, exit 2 from the CLI (was: a traceback)."""
+    import sys
+
+    from cbc_master import cli
+    from cbc_master.service import ServiceSetupError
+    from conftest import build_hopf
+    from test_cbc_master import small_rig
+
+    cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
+    with pytest.raises(ServiceSetupError, match=r"--scheduler not-an-address: no Dask scheduler there \(.*\); "
+                                                r"start one \(dask scheduler\) and give its address"):
+        EvaluationService(cfg, hopf_fmu, None, scheduler="not-an-address")
+    rig = small_rig(tmp_path, hopf_fmu)
+    assert cli.main(["trace", "--rig", str(rig), "--out", str(tmp_path / "a"), "--scheduler", "not-an-address"]) == 2
+    assert capsys.readouterr().err.startswith("error: --scheduler not-an-address: no Dask scheduler there")
+    plain = build_hopf(tmp_path / "plain", with_state=False)
+    assert cli.main(["trace", "--rig", str(rig), "--fmu", str(plain), "--out", str(tmp_path / "b"),
+                     "--workers", "2"]) == 2
+    assert "parallel evaluation needs an FMU with state snapshots" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # as if the cluster extra were not installed
+    with pytest.raises(ServiceSetupError, match=r"pip install 'shimmy-cbc\[cluster\]'"):
+        EvaluationService(cfg, hopf_fmu, None, scheduler="tcp://127.0.0.1:8786")
