@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import zipfile
 from pathlib import Path
@@ -48,6 +49,41 @@ def _fmu_path(args, cfg: RigConfig) -> str:
             raise RigError([f"FMU {p}: has no modelDescription.xml"])
     check_usable(p)  # FMI 2.0 co-simulation with a binary for here, or UnusableFMUError before any work
     return path
+
+
+def _workers(text: str) -> int:
+    """--workers: an integer >= 1 (1: serial). Why a type: 0 or -3 used to run serially without a word."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1 or str(n) != text.strip():
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1 (1: serial), got {text!r}")
+    return n
+
+
+class UsageError(ValueError):
+    """An option the command cannot work with (exit 2, like argparse's own errors)."""
+
+
+def _check_out(out: str) -> None:
+    """--out must be a folder that exists or can be made, and be writable: refused before any work,
+    not after the sweep (was: a traceback from mkdir). Tried, not inferred from permission bits
+    (root, read-only file systems, /proc): a probe folder is made and removed where it would go."""
+    import tempfile
+
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"--out {p}: is a file, expected a folder")
+    base = p
+    while not base.exists():  # the nearest existing ancestor is where the folders would be made
+        base = base.parent
+    if not base.is_dir():
+        raise UsageError(f"--out {p}: cannot be made, {base} is not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".cbc-master-probe-", dir=base))
+    except OSError as e:
+        raise UsageError(f"--out {p}: cannot write in {base} ({e.strerror})") from None
 
 
 def _check(args) -> int:
@@ -108,7 +144,7 @@ def build_parser(rig_default: str | None = None) -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="output folder")
     t.add_argument("--resume", action="store_true", help="continue a killed run from its journal")
     t.add_argument("--overwrite", action="store_true", help="discard the journal and branch files in --out")
-    t.add_argument("--workers", type=int, default=1, help="worker processes (batches of evaluations, the sweep beside the trace)")
+    t.add_argument("--workers", type=_workers, default=1, help="worker processes (batches of evaluations, the sweep beside the trace)")
     t.add_argument("--scheduler", help="Dask distributed scheduler address (instead of local workers)")
     t.add_argument("--corrector", choices=list(CORRECTOR_HELP), metavar="NAME",
                    help=f"overrides the rig file's [continuation] corrector (default there: {DEFAULT_CORRECTOR}). "
@@ -120,7 +156,7 @@ def build_parser(rig_default: str | None = None) -> argparse.ArgumentParser:
     r.add_argument("--quick", action="store_true", help="coarse version for CI (the rig's [study.quick])")
     r.add_argument("--resume", action="store_true", help="continue an interrupted study")
     r.add_argument("--overwrite", action="store_true", help="discard the study in --out and run it anew")
-    r.add_argument("--workers", type=int, default=2, help="worker processes (the sweep, the trace and the "
+    r.add_argument("--workers", type=_workers, default=2, help="worker processes (the sweep, the trace and the "
                    "cross-checks share them)")
     n = sub.add_parser("noise-study", help="trace the branch on an emulated noisy rig at the levels of the rig's "
                                            "[noise_study] and compare with the clean branch")
@@ -131,7 +167,7 @@ def build_parser(rig_default: str | None = None) -> argparse.ArgumentParser:
     n.add_argument("--quick", action="store_true", help="the rig file's quick_levels")
     n.add_argument("--resume", action="store_true", help="continue an interrupted study")
     n.add_argument("--overwrite", action="store_true", help="discard earlier noisy traces in OUT/noise/")
-    n.add_argument("--workers", type=int, default=2, help="worker processes of each level's trace")
+    n.add_argument("--workers", type=_workers, default=2, help="worker processes of each level's trace")
     c = sub.add_parser("check", help="check a rig file against an FMU and exit")
     c.add_argument("--fmu", help="plant FMU (default: [fmu] path of the rig file)")
     c.add_argument("--rig", required=True, help="rig file (TOML)")
@@ -165,8 +201,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
+        if getattr(args, "out", None) is not None:
+            _check_out(args.out)
         return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study}[args.cmd](args)
-    except (RigError, UnusableFMUError, ServiceSetupError) as e:
+    except (RigError, UnusableFMUError, ServiceSetupError, UsageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except (TraceFailed, FMUStepError) as e:

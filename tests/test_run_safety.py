@@ -212,6 +212,30 @@ def test_fmus_this_master_cannot_drive_are_refused_by_name_before_any_work(ref, 
     assert r.returncode == 2 and "model exchange only" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_options_a_run_cannot_work_with_are_refused_before_any_work(ref, tmp_path, capsys):
+    """--workers below 1 or not an integer (were: run serially without a word), an --out that cannot be
+    made or written (was: a traceback from mkdir): exit 2 naming the option, nothing made."""
+    from cbc_master import cli as cli_module
+
+    rig, _, _ = ref
+    for bad in ("0", "-3", "1.5", "two"):
+        for cmd in (["trace", "--rig", str(rig), "--out", str(tmp_path / "o")], ["reproduce"], ["noise-study"]):
+            with pytest.raises(SystemExit) as e:
+                cli_module.main([*cmd, "--workers", bad])
+            assert e.value.code == 2
+            assert f"argument --workers: must be an integer >= 1 (1: serial), got '{bad}'" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    cases = [(tmp_path / "file" / "sub", f"cannot be made, {tmp_path / 'file'} is not a folder"),
+             (Path("/proc/no-such-folder/o"), "cannot write in /proc ("),  # (even as root: tried, not inferred)
+             (tmp_path / "file", "is a file, expected a folder")]
+    for cmd in (["trace", "--rig", str(rig)], ["reproduce", "--rig", str(rig)], ["noise-study", "--rig", str(rig)]):
+        for out, words in cases:
+            assert cli_module.main([*cmd, "--out", str(out)]) == 2
+            err = capsys.readouterr().err
+            assert err.startswith(f"error: --out {out}: {words}"), (cmd, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # no output folder, no probe left
+
+
 def test_workers_die_with_their_parent(ref, tmp_path):
     rig, _, _ = ref
     p = subprocess.Popen([sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(rig), "--out",
