@@ -2,6 +2,7 @@
 import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -166,6 +167,7 @@ def test_bad_parameters_name_the_parameter(name, value):
     (["simulate", "--V", "1.5", "--T", "1e12", "--out", "x.csv"], "--T"),
     (["simulate", "--V", "1.5", "--T", "1", "--dt", "1e-300", "--out", "x.csv"], "--dt"),
     (["simulate", "--V", "1.5", "--T", "1", "--out", "missing/x.csv"], "--out"),
+    (["simulate", "--V", "1.5", "--T", "1", "--out", "/proc/x.csv"], "--out"),  # unwritable even for root
     (["critical-speed", "--V-min", "0"], "--V-min"),
     (["critical-speed", "--V-min", "3", "--V-max", "1"], "--V-max")])
 def test_cli_options_are_checked_before_any_work(args, option, tmp_path, monkeypatch, capsys):
@@ -175,6 +177,16 @@ def test_cli_options_are_checked_before_any_work(args, option, tmp_path, monkeyp
     assert main(args) == 2
     assert f"option {option}=" in capsys.readouterr().err
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_cli_out_check_leaves_an_existing_file_as_it_was_and_makes_none(tmp_path):
+    from tyre_caster.cli import _can_write
+
+    kept = tmp_path / "kept.csv"
+    kept.write_text("old run\n")
+    assert _can_write(kept) and kept.read_text() == "old run\n"  # probed by appending nothing
+    assert _can_write(tmp_path / "new.csv") and not (tmp_path / "new.csv").exists()
+    assert not _can_write(Path("/proc/new.csv"))
 
 
 def test_cli_range_messages_say_whether_the_lower_bound_is_allowed(tmp_path, monkeypatch, capsys):

@@ -50,6 +50,20 @@ def _critical(args: argparse.Namespace) -> int:
     return 0
 
 
+def _can_write(out: Path) -> bool:
+    """Tried, not inferred from permission bits (root, read-only file systems, /proc): open the file
+    for appending, and remove it again if this made it."""
+    existed = out.exists()
+    try:
+        with open(out, "a"):
+            pass
+    except OSError:
+        return False
+    if not existed:
+        out.unlink()
+    return True
+
+
 def _simulate(args: argparse.Namespace) -> int:
     _bounded("--V", args.V, 0.0, MAX_SPEED)
     _bounded("--T", args.T, 0.0, 3600.0)
@@ -58,7 +72,7 @@ def _simulate(args: argparse.Namespace) -> int:
         raise ParameterError(f"options --T={args.T!r} / --dt={args.dt!r}: more than 2e7 samples; use a larger --dt")
     _bounded("--Omega0", abs(args.Omega0), -1.0, 1e3)
     out = Path(args.out)
-    if not out.parent.is_dir() or not os.access(out.parent, os.W_OK) or out.is_dir():
+    if not out.parent.is_dir() or not os.access(out.parent, os.W_OK) or out.is_dir() or not _can_write(out):
         raise ParameterError(f"option --out={args.out!r}: must be a file in an existing, writable folder")
     p = _params(args, V=args.V)
     run = simulate(p, args.T, psi0=args.psi0, Omega0=args.Omega0, dt=args.dt)
