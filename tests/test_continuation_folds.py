@@ -315,6 +315,7 @@ def test_a_trace_that_stops_finding_roots_halves_its_step_twice_tries_the_corner
         "no root at step length 1; retrying at 0.5", "no root at step length 0.5; retrying at 0.25"]
     corner = tried[3]  # the descent's parameter rises: one half-width back down
     assert corner.parameter == pytest.approx(pts[-1].parameter - HALF_WIDTH)
+    assert (corner.A0, corner.omega, corner.A1) == (pts[-1].A0, pts[-1].omega, pts[-1].A1_target)  # held from there
     p_pred, A_pred = tried[2].at(tried[2].centre)
     assert why == f"no root near mu={p_pred:.5g}, A1_target={A_pred:.5g}"
 

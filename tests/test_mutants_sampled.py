@@ -9,6 +9,7 @@ own values read by name, an independent path to the same variables.
 import json
 import math
 import re
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -940,3 +941,113 @@ def test_a_boolean_record_reads_its_value_while_it_is_true(tyre_fmu):
         assert got["F_tyre"] == float(rig.fmu.get("F_tyre"))
     finally:
         rig.close()
+
+
+# ---- seed 9's survivors (each checked by applying the mutant by hand: the test fails) ---------------
+def test_the_line_is_orthogonal_to_the_parabolas_tangent_at_the_predicted_point_for_any_step():
+    """On a circle (scaled coordinates, equal arcs) the line through the prediction is orthogonal to
+    the tangent of the parabola through the three points at the step's arclength, for a short step
+    (a retried one) as for a whole one; the parabola here is numpy's fit of each coordinate against
+    arclength, an independent path to the same curve."""
+    import numpy as np
+    from cbc_master.continuation import _line_problem
+
+    kappa = 0.3
+    th = [0.0, 0.1 * kappa, 0.2 * kappa]
+    hist = _pts([(math.sin(t) / kappa, (1 - math.cos(t)) / kappa) for t in th])
+    q = np.array([(p.parameter, p.A1_target) for p in hist])
+    s = np.array([-np.linalg.norm(q[1] - q[0]) - np.linalg.norm(q[2] - q[1]), -np.linalg.norm(q[2] - q[1]), 0.0])
+    fits = [np.polyfit(s, q[:, j], 2) for j in range(2)]
+    for ds in (0.25, 0.5, 1.0):
+        prob = _line_problem(hist, ds, 1.0, 1.0, None, 0, 0.1, 0.05)
+        tangent = np.array([np.polyval(np.polyder(f), ds) for f in fits])
+        assert (prob.parameter, prob.A1) == pytest.approx(tuple(np.polyval(f, ds) for f in fits), rel=1e-9)
+        d = np.array(prob.direction)
+        assert abs(float(d @ tangent)) < 1e-9 * np.linalg.norm(d) * np.linalg.norm(tangent), ds
+        assert np.linalg.norm(d) == pytest.approx(1.0)
+
+
+def test_a_kick_past_the_fold_ends_only_its_own_chain(hopf_fmu):
+    """Sweep kicks are extra chains: one placed past the fold (mu = -1.2; the example plant's fold
+    is at -0.99916 by shooting) finds no cycle and says so, and the sweep keeps the other chains'
+    points and fold bracket; only the first chain's failure (the sweep's own kick) fails the sweep."""
+    import hopf_reference
+    from cbc_master.continuation import open_loop_sweep
+    from cbc_master.service import EvaluationService
+
+    service = EvaluationService(RigConfig.from_toml(HOPF_RIG), hopf_fmu, None)
+    said = []
+    try:
+        res = open_loop_sweep(service, -0.5, 0.05, -1.3, -0.45, 0.05, kicks=(-1.2,), progress=said.append)
+    finally:
+        service.close()
+    assert res.failure is None
+    assert "open loop: no stable cycle at mu=-1.2 from the kick: A1=" in "\n".join(said)
+    (alive, gone), = res.lost_between
+    assert gone < hopf_reference.fold() < alive
+    assert min(p.parameter for p in res.points) == alive and max(p.parameter for p in res.points) == pytest.approx(-0.45)
+
+
+def test_the_regression_orbit_is_interpolated_at_the_roots_own_weight():
+    from test_correctors_fake import NoisyService, problem
+    from cbc_master.correctors import RegressionCorrector
+    import numpy as np
+
+    for seed in range(5):
+        sol = RegressionCorrector(uncertainty_target=1e-9).solve(NoisyService(rng=np.random.default_rng(seed)),
+                                                                 problem("parameter", 1.31))
+        (xa, _), (xb, _), w = sol.bracket
+        assert w == pytest.approx((sol.value - xa) / (xb - xa), rel=1e-12)
+
+
+def test_the_bifurcation_plot_marks_the_open_loop_fold(hopf_fmu, tmp_path, monkeypatch):
+    import cbc_master.run
+    from test_cbc_master import small_rig
+
+    text = small_rig(tmp_path, hopf_fmu).read_text().replace("down_to = -0.6", "down_to = -1.2")
+    rig = tmp_path / "fold.toml"
+    rig.write_text(text)
+    seen = {}
+    monkeypatch.setattr(cbc_master.run, "bifurcation_plot", lambda points, path, *a, marks, **kw: seen.update(marks))
+    meta = cbc_master.run.run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o", progress=lambda m: None)
+    (alive, _), = meta["fold_bracket_open_loop"]
+    assert seen == {"fold (open loop)": alive}
+
+
+class _FakeSweepService:
+    def __init__(self, workers: int):
+        self.pool_workers = workers
+
+
+def test_the_sweep_runs_beside_the_trace_only_with_a_pool_and_leaves_it_a_worker(monkeypatch):
+    """With a pool (2 workers) the sweep runs in a thread, with capacity 1 while the trace runs and 2
+    once the trace waits for it; serially it has run before the constructor returns."""
+    import threading
+
+    import cbc_master.run
+
+    go, capacities = threading.Event(), []
+
+    def fake_sweep(service, journal, progress, capacity=None):
+        if capacity is not None:
+            capacities.append(capacity())
+            go.wait(5)
+            capacities.append(capacity())
+        return ("points", "lost", None, "cost")
+
+    monkeypatch.setattr(cbc_master.run, "run_sweep", fake_sweep)
+    serial = cbc_master.run._SweepBeside(_FakeSweepService(1), None, print)
+    assert serial.finished == ("points", "lost", None, "cost") and serial._thread is None
+    beside = cbc_master.run._SweepBeside(_FakeSweepService(2), None, print)
+    try:
+        assert beside.finished is None  # still running
+        deadline = time.time() + 5
+        while not capacities and time.time() < deadline:
+            time.sleep(0.01)
+        assert capacities == [1]  # one worker kept for the trace
+        threading.Timer(0.2, go.set).start()
+        assert beside.result() == ("points", "lost", None, "cost") and capacities == [1, 2]
+        assert beside.finished == beside.result()
+    finally:
+        go.set()
+        beside.close()
