@@ -230,23 +230,29 @@ def test_a_widened_root_stands_when_its_polish_finds_nothing():
     assert svc.cost.evaluations > 21                # the polish was tried (and widened) before giving up
 
 
+@dataclass
+class StatedNoise(FakeService):
+    """The fake with a stated noise `sem` on A1 and R (its values stay exact) and, after the first
+    `outliers_after` evaluations, a gross error of -1 on both (None: never)."""
+
+    sem: float = 0.01
+    outliers_after: int | None = None
+
+    def evaluate(self, requests):
+        out = super().evaluate(requests)
+        for r in out:
+            r.A1_sem = r.R_sem = self.sem
+            if self.outliers_after is not None and self.cost.evaluations > self.outliers_after:
+                r.A1 -= 1.0
+                r.R_mean -= 1.0
+        return out
+
+
 @pytest.fixture
 def outliers():
-    """The fake with a stated noise and a gross error on every evaluation after the bracket's two:
-    the regression's extra nodes lie far off the line through the bracket."""
-
-    @dataclass
-    class Outliers(FakeService):
-        def evaluate(self, requests):
-            out = super().evaluate(requests)
-            for r in out:
-                r.A1_sem = r.R_sem = 0.01
-                if self.cost.evaluations > 2:
-                    r.A1 -= 1.0
-                    r.R_mean -= 1.0
-            return out
-
-    return Outliers(k=1.0, c=0.0)
+    """Every evaluation after the bracket's two is an outlier: the regression's extra nodes lie far off
+    the line through the bracket."""
+    return StatedNoise(k=1.0, c=0.0, outliers_after=2)
 
 
 def test_a_regression_line_swamped_by_outliers_keeps_the_brackets_root(outliers):
@@ -264,20 +270,12 @@ def test_a_regression_root_still_too_uncertain_after_its_node_budget_is_refused(
     give_up (10 %) of A1: no solution rather than an amplitude that is mostly noise."""
     from cbc_master.correctors import RegressionCorrector
 
-    @dataclass
-    class Hopeless(FakeService):
-        def evaluate(self, requests):
-            out = super().evaluate(requests)
-            for r in out:
-                r.A1_sem = r.R_sem = 0.5
-            return out
-
-    svc = Hopeless()
+    svc = StatedNoise(sem=0.5)
     assert RegressionCorrector().solve(svc, problem("parameter", 1.32)) is None
     # the bracket (3 evaluations here: a secant step), then extra pairs until another would pass max_nodes
     assert 3 < svc.cost.evaluations <= RegressionCorrector().max_nodes < svc.cost.evaluations + 2
     # the same noise stated ten times smaller is accepted, at the same root
-    svc = FakeService()
+    svc = StatedNoise(sem=0.05)
     sol = RegressionCorrector().solve(svc, problem("parameter", 1.32))
     assert sol is not None and abs(sol.value - P_STAR) < 1e-3
 
