@@ -52,7 +52,25 @@ def c_oscillator_fmus(tmp_path_factory) -> dict[str, Path]:
     sys.modules[spec.name] = mod  # (dataclasses look their module up while the file executes)
     spec.loader.exec_module(mod)
     out = tmp_path_factory.mktemp("c_oscillator")
-    return {"tunable": mod.build(out, tunable=True), "fixed": mod.build(out, tunable=False)}
+    fixed = mod.build(out, tunable=False)
+    return {"tunable": mod.build(out, tunable=True), "fixed": fixed,
+            "fixed-no-snapshots": without_snapshots(fixed, out / "COscillatorFixedNoSnapshots.fmu")}
+
+
+def without_snapshots(fmu: Path, out: Path) -> Path:
+    """The FMU with canGetAndSetFMUstate and canSerializeFMUstate declared false (its binary unchanged):
+    what many exporting tools give, so the master must run on from each state instead of restoring it."""
+    import re
+    import zipfile
+
+    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as dst:
+        for name in src.namelist():
+            data = src.read(name)
+            if name == "modelDescription.xml":
+                data, n = re.subn(rb'(canGetAndSetFMUstate|canSerializeFMUstate)="true"', rb'\1="false"', data)
+                assert n == 2, "both capability flags were expected in the model description"
+            dst.writestr(name, data)
+    return out
 
 
 def spread(points: list, k: int) -> list:

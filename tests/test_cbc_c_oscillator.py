@@ -15,11 +15,16 @@ from conftest import C_EXAMPLE, spread
 RIG = C_EXAMPLE / "c_oscillator.rig.toml"
 TOL = 0.005  # the issue's acceptance: branches and fold within 0.5 % of shooting
 
-@pytest.fixture(scope="module", params=["tunable", "fixed"])
+@pytest.fixture(scope="module", params=["tunable", "fixed", "fixed-no-snapshots"])
 def traced(request, c_oscillator_fmus, tmp_path_factory):
+    """Each build traced (its name, branch.json, progress lines). The fixed build
+    without state snapshots cannot restore an anchor: each evaluation starts a new instance near its
+    target orbit, and must still give the same branches."""
     fmu = c_oscillator_fmus[request.param]
     cfg = RigConfig.from_toml(RIG)
-    assert check_rig(cfg, PlantFMU(fmu)) == []
+    plant = PlantFMU(fmu)
+    assert check_rig(cfg, plant) == []
+    assert plant.capabilities.can_get_set_state == (request.param != "fixed-no-snapshots")
     out = tmp_path_factory.mktemp(f"cosc-{request.param}")
     said = []
     run_trace(cfg, fmu, out, progress=said.append)
@@ -27,7 +32,8 @@ def traced(request, c_oscillator_fmus, tmp_path_factory):
 
 
 def test_the_parameter_path_is_the_one_the_fmu_allows(traced):
-    kind, doc, said = traced
+    variant, doc, said = traced
+    kind = variant.split("-")[0]  # how the parameter moves: 'tunable' or 'fixed'
     meta = doc["meta"]
     assert meta["corrector"] == "bracket"  # the default: unbiased
     assert meta["parameter_path"].startswith(kind)
@@ -48,7 +54,7 @@ def test_stable_branch_matches_shooting(traced):
 
 
 def test_unstable_branch_and_fold_match_shooting(traced):
-    _, doc, _ = traced
+    variant, doc, _ = traced
     cbc = sorted((p for p in doc["points"] if p["branch"] == "cbc"), key=lambda p: p["seq"])
     i_fold = min(range(len(cbc)), key=lambda i: cbc[i]["parameter"])
     unstable = cbc[: i_fold]  # from the Hopf end up to (not including) the fold point
@@ -62,4 +68,8 @@ def test_unstable_branch_and_fold_match_shooting(traced):
     for p in spread(cbc[i_fold + 1:], 3):  # past the fold: the stable branch
         assert p["A1"] == pytest.approx(ref.cycle(p["parameter"], "stable")[0], rel=TOL)
     (alive, gone), = doc["meta"]["fold_bracket_open_loop"]
-    assert gone < eps_fold < alive and alive - gone <= TOL * abs(eps_fold) * 2
+    assert gone < eps_fold < alive
+    if variant != "fixed-no-snapshots":
+        assert alive - gone <= TOL * abs(eps_fold) * 2  # bisected from a snapshot of the last live state
+    else:  # nothing to bisect from: the bracket is the sweep's step
+        assert alive - gone == pytest.approx(RigConfig.from_toml(RIG).openloop.step)
