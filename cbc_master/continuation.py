@@ -116,17 +116,19 @@ def _run_chain(runner, chain: SweepChain, step: float, alive: float, bisect: int
     lost = []
     p = chain.kick_at + chain.direction * step
     last_alive = (chain.kick_at, _snapshot(rig))
+    orbit = (res.A1, res.A0, res.omega)  # of the last live cycle
     while (p - chain.until) * chain.direction <= 1e-12:
         c0 = runner.cost.copy()
         res = runner.evaluate([EvalRequest(p, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
         if not (res.settled and res.A1 > alive):  # a slow drift past a fold is not a cycle
             msgs.append(f"open loop {cfg.parameter}={p:.4g}: cycle gone (A1={res.A1:.3g}, settled={res.settled})")
-            lost.append(_bisect(runner, last_alive, p, alive, gate, bisect, points, msgs.append))
+            lost.append(_bisect(runner, last_alive, p, alive, gate, bisect, points, msgs.append, orbit))
             break
         points.append(_stable_point(p, res, runner.cost - c0))
         msgs.append(f"open loop {cfg.parameter}={p:.4g}: A1={res.A1:.5g} peak={res.peak:.5g} "
                     f"omega={res.omega:.4g} settled={res.settled}")
         last_alive = (p, _snapshot(rig, last_alive[1]))
+        orbit = (res.A1, res.A0, res.omega)
         p += chain.direction * step
     else:  # reached the end with the cycle alive: the last snapshot is not needed
         if last_alive[1] is not None:
@@ -141,7 +143,8 @@ def open_loop_sweep(service: EvaluationService, start: float, step: float, down_
     """Stable orbits from a large kick at `start`, then running on while stepping the parameter
     down and up (like turning the belt speed of a rig); where the amplitude falls below `alive`, or
     does not settle (the slow passage past a fold), the cycle has disappeared, and the bracket is
-    narrowed by bisection from a snapshot of the last live state (when supported). The chains of
+    narrowed by bisection from the last live cycle (:func:`_bisect`: its snapshot, or for an FMU
+    without snapshots a fresh start on its orbit). The chains of
     :func:`sweep_chains` run at once with workers; the points are the same either way. `cost` and
     `capacity` go to :meth:`EvaluationService.run_chains` (the sweep's own account; how many chains
     may run at once)."""
@@ -162,23 +165,38 @@ def open_loop_sweep(service: EvaluationService, start: float, step: float, down_
     return SweepResult(points, lost)
 
 
-def _bisect(service, last_alive, p_gone, alive, gate, n, points, progress) -> tuple[float, float]:
+def _bisect(service, last_alive, p_gone, alive, gate, n, points, progress,
+            orbit: tuple[float, float, float] | None = None) -> tuple[float, float]:
+    """Narrow the bracket (last live parameter, first gone) n times: each midpoint run on open loop
+    from the last live cycle's state (a snapshot), or, for an FMU without snapshots, started afresh
+    on that cycle's orbit (`orbit` = A1, A0, omega; the rig's [on_orbit_start]), as a lab sets the
+    speed and gives the wheel the amplitude it last had. Without either the bracket stays a step wide."""
     rig = service.rig
     p_ok, state = last_alive
-    if state is None:
+    fresh = state is None and orbit is not None and bool(service.cfg.on_orbit_start.angle)
+    if state is None and not fresh:
         return (p_ok, p_gone)
     for _ in range(n):
         mid = 0.5 * (p_ok + p_gone)
-        rig.restore(state)
         c0 = service.cost.copy()
-        res = service.evaluate([EvalRequest(mid, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)])[0]
+        if fresh:  # a cold start on the orbit: journaled and replayed like any other request
+            req = EvalRequest(mid, orbit[0], orbit[1], orbit[2], control=False, gate=gate)
+        else:
+            rig.restore(state)
+            req = EvalRequest(mid, 0.0, 0.0, 1.0, control=False, start="continue", gate=gate)
+        res = service.evaluate([req])[0]
         if res.settled and res.A1 > alive:
             points.append(_stable_point(mid, res, service.cost - c0))
-            p_ok, state = mid, _snapshot(rig, state)
+            p_ok = mid
+            if fresh:
+                orbit = (res.A1, res.A0, res.omega)
+            else:
+                state = _snapshot(rig, state)
         else:
             p_gone = mid
         progress(f"open loop bisection: cycle alive at {p_ok:.5g}, gone at {p_gone:.5g}")
-    rig.free(state)
+    if state is not None:
+        rig.free(state)
     return (p_ok, p_gone)
 
 

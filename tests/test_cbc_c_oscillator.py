@@ -54,7 +54,7 @@ def test_stable_branch_matches_shooting(traced):
 
 
 def test_unstable_branch_and_fold_match_shooting(traced):
-    variant, doc, _ = traced
+    _, doc, _ = traced
     cbc = sorted((p for p in doc["points"] if p["branch"] == "cbc"), key=lambda p: p["seq"])
     i_fold = min(range(len(cbc)), key=lambda i: cbc[i]["parameter"])
     unstable = cbc[: i_fold]  # from the Hopf end up to (not including) the fold point
@@ -68,8 +68,5 @@ def test_unstable_branch_and_fold_match_shooting(traced):
     for p in spread(cbc[i_fold + 1:], 3):  # past the fold: the stable branch
         assert p["A1"] == pytest.approx(ref.cycle(p["parameter"], "stable")[0], rel=TOL)
     (alive, gone), = doc["meta"]["fold_bracket_open_loop"]
-    assert gone < eps_fold < alive
-    if variant != "fixed-no-snapshots":
-        assert alive - gone <= TOL * abs(eps_fold) * 2  # bisected from a snapshot of the last live state
-    else:  # nothing to bisect from: the bracket is the sweep's step
-        assert alive - gone == pytest.approx(RigConfig.from_toml(RIG).openloop.step)
+    # bisected from a snapshot of the last live state, or without snapshots from fresh starts on its orbit
+    assert gone < eps_fold < alive and alive - gone <= TOL * abs(eps_fold) * 2

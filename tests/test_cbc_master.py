@@ -103,13 +103,37 @@ def test_fmu_without_state_support_runs_on_and_refuses_parallel(tmp_path):
     service = EvaluationService(cfg, fmu, Journal(tmp_path / "j.jsonl"))
     assert not service.rig.supports_snapshots
     sw = open_loop_sweep(service, -0.5, 0.1, -0.5, -0.5, 0.05)
-    assert sw.lost_between == []  # no bisection without snapshots, and nothing lost here
+    assert sw.lost_between == []  # nothing lost here
     p = enter_unstable_branch(service, sw.points[0], 0.1, 0.05, 5.0)  # warm starts by running on
     service.close()
     assert p is not None and p.stability == "unstable"
     assert p.A1 == pytest.approx(hopf_reference.cycles(-0.5)[0][0], rel=0.03)
     with pytest.raises(RuntimeError, match="snapshots"):
         EvaluationService(cfg, fmu, None, workers=2)
+
+
+def test_without_snapshots_the_fold_is_bisected_from_fresh_starts_on_the_last_live_orbit(tmp_path):
+    """An FMU without state snapshots cannot run on from the last live cycle's state: each midpoint
+    starts afresh on that cycle's orbit ([on_orbit_start]), so the open-loop fold is still bracketed
+    to step / 2^bisections around the shooting reference's; without [on_orbit_start] there is no way
+    to start on an orbit, and the bracket stays the sweep's step."""
+    from cbc_master.continuation import open_loop_sweep
+
+    fmu = build_hopf(tmp_path, with_state=False)
+    doc = tomllib.loads((EXAMPLE / "hopf_oscillator.rig.toml").read_text())
+    fold = hopf_reference.fold()
+    for on_orbit, width in ((True, 0.05 / 8), (False, 0.05)):
+        d = dict(doc) if on_orbit else {k: v for k, v in doc.items() if k != "on_orbit_start"}
+        service = EvaluationService(RigConfig.from_dict(d), fmu, None)
+        said = []
+        try:
+            sw = open_loop_sweep(service, -0.5, 0.05, -1.2, -0.5, 0.05, bisect=3, progress=said.append)
+        finally:
+            service.close()
+        (alive, gone), = sw.lost_between
+        assert gone < fold < alive and alive - gone == pytest.approx(width), on_orbit
+        assert sum(m.startswith("open loop bisection") for m in said) == (3 if on_orbit else 0)
+        assert min(p.parameter for p in sw.points) == alive  # the bisection's live midpoints are sweep points
 
 
 # ---- journal and resume -----------------------------------------------------------------------
