@@ -117,6 +117,27 @@ def test_without_a_journal_every_request_is_computed(hopf_fmu, fake_plant):
     svc.close()
 
 
+def test_the_services_wall_time_is_the_time_its_calls_took(hopf_fmu, monkeypatch):
+    """cost.wall_time is the service's own clock over its calls (not the results' stated wall times):
+    a plant that takes 50 ms per evaluation, three calls of two requests, about 0.3 s."""
+    import time
+
+    def slow(self, req):
+        time.sleep(0.05)
+        return fake_result(req)  # states wall_time 0.01: not what the service reports
+
+    monkeypatch.setattr(evaluation.Evaluator, "evaluate", slow)
+    svc = EvaluationService(example_cfg(hopf_fmu), hopf_fmu)
+    try:
+        t0 = time.perf_counter()
+        for p in (-0.5, -0.4, -0.3):
+            svc.evaluate([EvalRequest(p, 0.4, 0.0, 6.0), EvalRequest(p, 0.5, 0.0, 6.0)])
+        elapsed = time.perf_counter() - t0
+    finally:
+        svc.close()
+    assert 0.3 <= svc.cost.wall_time <= elapsed
+
+
 def test_a_fixed_parameter_has_an_anchor_per_parameter_value(hopf_fmu, tmp_path, fake_plant):
     """For a fixed (not tunable) parameter each value needs its own anchor run: counted per value."""
     import tomllib
