@@ -52,9 +52,13 @@ def c_oscillator_fmus(tmp_path_factory) -> dict[str, Path]:
     sys.modules[spec.name] = mod  # (dataclasses look their module up while the file executes)
     spec.loader.exec_module(mod)
     out = tmp_path_factory.mktemp("c_oscillator")
-    fixed = mod.build(out, tunable=False)
-    return {"tunable": mod.build(out, tunable=True), "fixed": fixed,
-            "fixed-no-snapshots": without_snapshots(fixed, out / "COscillatorFixedNoSnapshots.fmu")}
+    return {"tunable": mod.build(out, tunable=True), "fixed": mod.build(out, tunable=False)}
+
+
+@pytest.fixture(scope="session")
+def c_oscillator_fixed_without_snapshots(c_oscillator_fmus, tmp_path_factory) -> Path:
+    """The fixed C plant declaring no state snapshots (see :func:`without_snapshots`)."""
+    return without_snapshots(c_oscillator_fmus["fixed"], tmp_path_factory.mktemp("cosc_ns") / "COscillatorFixedNS.fmu")
 
 
 def without_snapshots(fmu: Path, out: Path) -> Path:

@@ -20,7 +20,8 @@ def traced(request, c_oscillator_fmus, tmp_path_factory):
     """Each build traced (its name, branch.json, progress lines). The fixed build
     without state snapshots cannot restore an anchor: each evaluation starts a new instance near its
     target orbit, and must still give the same branches."""
-    fmu = c_oscillator_fmus[request.param]
+    fmu = (c_oscillator_fmus[request.param] if request.param in c_oscillator_fmus
+           else request.getfixturevalue("c_oscillator_fixed_without_snapshots"))
     cfg = RigConfig.from_toml(RIG)
     plant = PlantFMU(fmu)
     assert check_rig(cfg, plant) == []
