@@ -27,15 +27,18 @@ What it does, in a clone of the committed state (never in the working tree):
    with timeouts, "no tests" (mutants in code that no selected test reaches in-process) and
    survivors listed separately, per file, before and after excluding the reporting modules.
 
-Known hang: mutmut forks each mutant's test process from a parent that has run the tests once (and
-still holds a worker pool and its threads), and a forked child that needs the FMU path may hang at
-once, before any test: 20 of a sample of 200 (session 6; every one in evaluation, fmu, measure,
-rig, journal, service), with 0 s of CPU. mutmut's limit is on CPU seconds, so it would wait for
-ever; killed, mutmut records it as 'segfault', i.e. killed, which it is not. So this script kills a
-test process that has used under a CPU second after 45 s and started nothing, re-tests each such
-mutant in a fresh pytest process (no fork; MUTANT_UNDER_TEST set before Python starts, so worker
-processes run the mutant too) on the tests mutmut maps to its function and their fixture-sharing ones, and reports that verdict
-(--keep keeps the earlier ones, in mutation-hung.json of the clone). Of the 20: 7 killed, 13 survived.
+Known hang: mutmut forks each mutant's test process from a parent that has run the tests once, and
+until session 9 that parent still held the shared worker pool (cbc_master.service._POOLS): a forked
+child that submits to it waits for ever (the pool's threads are not forked), with 0 s of CPU. 20 of
+a sample of 200 in session 6, 16 in session 9's seed 9. Since then tests/conftest.py closes the pools
+at the end of every pytest session (service.close_pools), so the parent forks none (checked: pytest
+in-process, then fork and a pool test in the child: hung for 60 s before, passes in 2 s after). The
+guard stays: this script kills a test process that has used under a CPU second after 45 s and
+started nothing, re-tests each such mutant in a fresh pytest process (no fork; MUTANT_UNDER_TEST set
+before Python starts, so worker processes run the mutant too) on the tests mutmut maps to its
+function and their fixture-sharing ones, and reports that verdict (--keep keeps the earlier ones,
+in mutation-hung.json of the clone). Of session 6's 20: 7 killed, 13 survived (mutmut's 'segfault'
+would have counted all 20 killed).
 A second kind (session 7: two ``run_chains`` mutants): the test computes for a while, then waits for
 ever on a thread the mutant killed. The script also kills a test process whose process tree has used
 no CPU for 180 s, and re-tests it the same way; a fresh process that stalls too is a 'timeout' (killed,

@@ -96,10 +96,14 @@ def start_workers(cfg: RigConfig, fmu_path: str | Path, workers: int) -> None:
 
 
 @atexit.register
-def _close_pools() -> None:
+def close_pools() -> None:
+    """Shut the shared worker pools down (at exit, or earlier): a process that forks after using one
+    must not hand its children a pool whose threads they lack (a child's first batch would wait for
+    ever; mutmut forks a test process per mutant). The next service starts a fresh pool."""
     for pool in _POOLS.values():
         pool.shutdown(wait=True, cancel_futures=True)
     _POOLS.clear()
+    _WARMED.clear()
 
 
 def _chain_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, fn, args: tuple):

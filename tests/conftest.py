@@ -20,6 +20,14 @@ def tyre_fmu(tmp_path_factory) -> Path:
 EXAMPLE = ROOT / "docs" / "examples" / "hopf_oscillator"
 
 
+def pytest_sessionfinish(session, exitstatus):
+    """Close the shared worker pools when the session ends, not only at exit: a process that runs
+    pytest in-process and then forks (mutmut, once per mutant) must not fork a live pool."""
+    from cbc_master.service import close_pools
+
+    close_pools()
+
+
 def build_hopf(out: Path, with_state: bool = True) -> Path:
     sys.path.insert(0, str(EXAMPLE))
     try:
