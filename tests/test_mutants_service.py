@@ -320,6 +320,30 @@ def test_a_pool_of_workers_gives_the_results_of_the_serial_service(hopf_fmu, tmp
     j.close()
 
 
+def test_with_a_pool_each_result_is_journaled_when_it_arrives_not_when_the_batch_ends(hopf_fmu, tmp_path):
+    """A batch of a short and a long evaluation on two workers: the short one's journal line is
+    written while the long one still runs (a kill then loses only unfinished work)."""
+    import time
+
+    cfg = example_cfg(hopf_fmu)
+    short = EvalRequest(-0.5, 0.5, 0.0, 6.3, gate=(4, 1e-5, 1e-4, 0.5))
+    long = EvalRequest(-0.45, 0.4, 0.0, 6.3, gate=(4, 1e-12, 1e-12, 300.0))  # never settles: 300 s simulated
+    j = Journal(tmp_path / "journal.jsonl")
+    par = EvaluationService(cfg, hopf_fmu, j, workers=2)
+    par.evaluate([EvalRequest(-0.4, 0.5, 0.0, 6.3, gate=(4, 1e-5, 1e-4, 0.2))] * 2)  # workers started
+    arrived = {}
+    par.on_result = lambda req, r: arrived.setdefault(req.key(), (time.perf_counter(), len(j.entries)))
+    try:
+        par.evaluate([long, short])
+        t_end = time.perf_counter()
+    finally:
+        par.close()
+        j.close()
+    (t_short, lines_short), (t_long, _) = arrived[short.key()], arrived[long.key()]
+    assert lines_short == 3  # the warm-up's two lines and its own, before the long one's
+    assert t_long - t_short > 0.3 and t_end >= t_long
+
+
 def test_reproduce_hands_its_options_to_the_study_and_maps_errors_to_exit_codes(monkeypatch, capsys):
     import cbc_master.study
     from cbc_master import cli
