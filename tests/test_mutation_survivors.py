@@ -58,7 +58,9 @@ def test_check_accepts_the_example_rig_and_names_what_is_wrong_with_a_bad_fmu_pa
     assert code == 2 and err.endswith("no FMU given: pass --fmu or set [fmu] path in the rig file\n"), err
 
 
-def test_trace_hands_its_options_to_run_trace_and_reports_the_cost(monkeypatch, tmp_path, capsys):
+def test_trace_hands_its_options_to_run_trace_and_reports_the_cost(hopf_fmu, monkeypatch, tmp_path, capsys):
+    import shutil
+
     import cbc_master.run
 
     seen = {}
@@ -68,9 +70,7 @@ def test_trace_hands_its_options_to_run_trace_and_reports_the_cost(monkeypatch, 
         return {"evaluations": 17, "sim_time": 123.4, "wall_time": 5.6}
 
     monkeypatch.setattr(cbc_master.run, "run_trace", fake_run_trace)
-    rig = small_rig(tmp_path, tmp_path / "HopfOscillator.fmu")
-    with zipfile.ZipFile(tmp_path / "HopfOscillator.fmu", "w") as z:
-        z.writestr("modelDescription.xml", "<fmiModelDescription/>")
+    rig = small_rig(tmp_path, shutil.copy(hopf_fmu, tmp_path / "HopfOscillator.fmu"))  # checked before run_trace
     code, out, err = run_cli(capsys, "trace", "--rig", rig, "--out", tmp_path / "o", "--corrector", "seed",
                              "--workers", "3", "--resume", "--scheduler", "tcp://127.0.0.1:1")
     assert code == 0 and err == ""
