@@ -71,6 +71,8 @@ def test_the_ascent_turns_at_the_fold_once_places_its_tip_and_stops_past_it(asce
     assert all(r.anchor is not None for reqs in requests for r in reqs)
     tips = [i for i, p in enumerate(pts) if p.note.startswith("fold tip")]
     assert len(tips) == 1 and sum("the parameter turned" in m for m in messages) == 1
+    # named at the point where the parameter was furthest (the last one before the turn and the tip)
+    assert f"the parameter turned: fold near mu={pts[tips[0] - 1].parameter:.5g}" in messages
     tip = pts[tips[0]]
     assert tip.parameter == pytest.approx(FOLD_MU, abs=3e-3) and tip.A1 == pytest.approx(FOLD_A, rel=0.06)
     before, after = pts[:tips[0]], pts[tips[0] + 1:]

@@ -287,3 +287,31 @@ def test_unknown_corrector_names_and_zero_problems_are_refused_by_name():
         make_corrector("mesh")
     with pytest.raises(ValueError, match="zero_problem='radius': must be 'amplitude' or 'control'"):
         RegressionCorrector(zero_problem="radius")
+
+
+def test_the_regression_adds_nodes_exactly_until_A1_is_known_to_its_relative_target():
+    """uncertainty_target is relative to A1 (0.005 of A1 = 0.4: 0.002): with a stated noise of 0.001 the
+    bracket's two nodes already give A1 to 0.00103, so no node is added; with 0.002 they give 0.00206,
+    so a pair is added, after which A1 is known to 0.00143 and the corrector stops."""
+    from cbc_master.correctors import RegressionCorrector
+
+    for sem, evaluations in ((0.001, 3), (0.002, 5)):
+        svc = StatedNoise(sem=sem)
+        sol = RegressionCorrector(uncertainty_target=0.005).solve(svc, problem("parameter", 1.32))
+        assert svc.cost.evaluations == evaluations, sem  # (the bracket itself: 3 here, one secant step)
+        assert sol.A1_err <= 0.005 * abs(sol.A1) and abs(sol.value - P_STAR) < 1e-5  # its contract
+
+
+def test_a_mesh_that_already_spans_the_bounds_is_not_widened():
+    """The seed corrector's first mesh covers the whole admissible range (bounds = centre -/+ half-width):
+    without a root there it gives up after that one mesh, not after max_widen more over the same range."""
+    from cbc_master.correctors import SeedSurrogateCorrector
+
+    class NoRoot(FakeService):
+        def phi(self, p, a):
+            return 0.1
+
+    svc = NoRoot()
+    prob = Problem("parameter", 1.32, A_STAR, 0.05, 0.0, 6.0, None, (1.27, 1.37))
+    assert SeedSurrogateCorrector().solve(svc, prob) is None
+    assert svc.cost.evaluations == 7

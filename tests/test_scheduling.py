@@ -3,6 +3,7 @@ prefetched evaluations. Each must leave the results exactly as a serial run give
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import time
 from pathlib import Path
 
@@ -101,6 +102,7 @@ def numbers(r) -> str:
 def test_a_prefetched_evaluation_is_the_one_evaluate_returns_counted_once(hopf_fmu, tmp_path):
     cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
     reqs = [EvalRequest(mu, 0.0, 0.0, 1.0, control=False, kick=True, gate=cfg.openloop.gate) for mu in (-0.5, -0.55)]
+    reqs[0] = replace(reqs[0], gate=(4, 1e-12, 1e-12, 60.0))  # never settles: 60 s simulated, long enough to time
     serial = EvaluationService(cfg, hopf_fmu, Journal(tmp_path / "s" / "journal.jsonl"))
     expected = serial.evaluate(reqs)
     serial.close()
@@ -108,12 +110,19 @@ def test_a_prefetched_evaluation_is_the_one_evaluate_returns_counted_once(hopf_f
     service = EvaluationService(cfg, hopf_fmu, journal, workers=2)
     try:
         service.prefetch(reqs[:1])
-        got = service.evaluate(reqs)
-        assert not service._ahead  # the prefetched run was collected, not run again
+        deadline = time.time() + 60
+        while not all(f.done() for f in service._ahead.values()) and time.time() < deadline:
+            time.sleep(0.02)
+        t0 = time.perf_counter()
+        first = service.evaluate(reqs[:1])  # already computed on a worker: collected, not computed again
+        collected = time.perf_counter() - t0
+        got = first + service.evaluate(reqs[1:])
+        assert not service._ahead
     finally:
         service.close()
         journal.close()
     assert [numbers(r) for r in got] == [numbers(r) for r in expected]
+    assert collected < 0.1 * expected[0].wall_time, (collected, expected[0].wall_time)
     assert service.cost.evaluations == 2 and service.cost.sim_time == serial.cost.sim_time
     lines = (tmp_path / "p" / "journal.jsonl").read_text().splitlines()
     assert sorted(json.loads(x)["key"] for x in lines) == sorted(r.key() for r in reqs)
