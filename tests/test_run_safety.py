@@ -131,7 +131,8 @@ def test_a_run_with_nothing_to_report_fails_with_the_reason(hopf_fmu, tmp_path):
     assert r.returncode == 3 and "no stable cycle" in r.stderr and "kick" in r.stderr
     meta = json.loads((tmp_path / "o" / "branch.json").read_text())["meta"]
     assert meta["status"] == "failed" and meta["error"].startswith("TraceFailed: ") and "no stable cycle" in meta["error"]
-    with pytest.raises(TraceFailed):
+    with pytest.raises(TraceFailed, match=r"^no stable cycle at mu=-0\.5 from the kick: .*: nothing to continue from "
+                                          r"\(make the \[kick\] larger, or move \[openloop\] start\)$"):
         run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o2", progress=lambda m: None)
 
 
