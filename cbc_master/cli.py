@@ -88,10 +88,11 @@ def _check_out(out: str) -> None:
 
 def _check(args) -> int:
     cfg = RigConfig.from_toml(args.rig)
-    problems = check_rig(cfg, PlantFMU(_fmu_path(args, cfg)))
+    fmu = _fmu_path(args, cfg)
+    problems = check_rig(cfg, PlantFMU(fmu))
     if problems:
         raise RigError(problems)
-    print(f"{args.rig}: fits {_fmu_path(args, cfg)}")
+    print(f"{args.rig}: fits {fmu}")
     return 0
 
 
