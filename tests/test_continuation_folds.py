@@ -63,6 +63,8 @@ def test_the_descent_follows_the_branch_down_to_A1_min_with_its_exponents(descen
     assert [p.stability for p in pts] == ["unstable"] * len(pts)
     for p in pts:
         assert p.exponent == pytest.approx(exponent(p.A1), rel=0.1), p.parameter
+    # each record names the branch it is on and the corrector that found it (the bracket's root here)
+    assert {(p.branch, p.corrector) for p in pts} == {("cbc", "bracket")}
 
 
 def test_the_ascent_turns_at_the_fold_once_places_its_tip_and_stops_past_it(ascent):
@@ -281,6 +283,7 @@ def test_a_point_without_a_bracket_is_certified_at_its_root_and_keeps_the_correc
     for p in pts:
         m = re.fullmatch(r"secant, (\d+) evaluations", p.note)
         assert m and p.evaluations == int(m.group(1)) + 3, (p.note, p.evaluations)
+        assert (p.branch, p.corrector) == ("cbc", "secant")  # a certified root, not a bracket's
         assert p.stability == "unstable" and p.stability_method.startswith("release test on both sides")
         assert abs(p.parameter - branch_mu(p.A1)) < 5e-4
 
