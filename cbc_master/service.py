@@ -80,10 +80,14 @@ _WARMED: set = set()
 def start_workers(cfg: RigConfig, fmu_path: str | Path, workers: int) -> None:
     """Start the local pool's workers and their FMU instances now, in the background, so their
     start-up (a second or so each) overlaps the caller's own preparations instead of delaying the
-    first batch. Once per pool, rig and FMU; nothing without a pool (workers <= 1)."""
+    first batch. Once per pool, rig and FMU; nothing without a pool (workers <= 1) or for an FMU
+    without state snapshots (the service refuses a pool for it: warming one would only delay that)."""
     if workers <= 1:
         return
-    from .fmu import extract_cached
+    from .fmu import extract_cached, read_description
+
+    if not read_description(fmu_path).coSimulation.canGetAndSetFMUstate:
+        return
 
     pool = _shared_pool(workers)
     key = (id(pool), str(fmu_path), repr(cfg))

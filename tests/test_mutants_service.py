@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from scipy.integrate import solve_ivp
 
-from cbc_master import evaluation
+from cbc_master import evaluation, service
 from cbc_master.evaluation import Anchor, EvalRequest, EvalResult, steps_for
 from cbc_master.fmu import FMUStepError, PlantFMU, extract_cached
 from cbc_master.journal import Journal
@@ -188,6 +188,10 @@ def test_parallel_evaluation_is_refused_for_an_fmu_without_state_snapshots(tmp_p
     svc = EvaluationService(example_cfg(fmu), fmu, workers=1)  # serially it runs
     assert not svc.rig.supports_snapshots
     svc.close()
+    # nor are workers started (warmed) for it in advance: the refusal comes before any pool exists
+    service.close_pools()
+    service.start_workers(example_cfg(fmu), fmu, 2)
+    assert service._POOLS == {} and service._WARMED == set()
 
 
 # ---- the FMU boundary --------------------------------------------------------------------------
