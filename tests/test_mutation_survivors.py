@@ -248,6 +248,20 @@ def test_a_root_outside_the_first_mesh_is_found_by_widening_then_resolved_at_the
     lo, hi = map(float, sol.note.removeprefix("mesh [").removesuffix("]").split(", "))
     assert lo == pytest.approx(-0.2 + 0.17, abs=1e-6) and hi == pytest.approx(0.05, abs=1e-6)  # (relative to it)
 
+    # a mesh clipped at one bound still widens towards the other (seed 11: `lo <= lo_b or hi >= hi_b`
+    # stopped as soon as either side reached its bound, and the root above was never found)
+    clipped = Problem("parameter", P_STAR - 0.17, A_STAR, 0.05, 0.0, 6.0, None, (P_STAR - 0.2, 10.0))
+    svc = FakeService()
+    sol = SeedSurrogateCorrector().solve(svc, clipped)
+    assert sol is not None and sol.value == pytest.approx(P_STAR, abs=1e-9)
+    first = [r.parameter for r in svc.seen[:7]]
+    assert min(first) == pytest.approx(P_STAR - 0.2) and max(first) == pytest.approx(P_STAR - 0.12)
+    # and one spanning both bounds is not widened again: 7 evaluations, then None
+    svc = FakeService()
+    assert SeedSurrogateCorrector().solve(svc, Problem("parameter", P_STAR - 0.17, A_STAR, 0.05, 0.0, 6.0, None,
+                                                      (P_STAR - 0.2, P_STAR - 0.13))) is None
+    assert svc.cost.evaluations == 7
+
     # unsettled evaluations are counted, not used
     class Flaky(FakeService):
         def evaluate(self, requests):
