@@ -134,6 +134,9 @@ def test_a_run_with_nothing_to_report_fails_with_the_reason(hopf_fmu, tmp_path):
     with pytest.raises(TraceFailed, match=r"^no stable cycle at mu=-0\.5 from the kick: .*: nothing to continue from "
                                           r"\(make the \[kick\] larger, or move \[openloop\] start\)$"):
         run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o2", progress=lambda m: None)
+    # the same reason when the sweep runs beside the trace (a pool; known only after the trace's own start)
+    with pytest.raises(TraceFailed, match=r"^no stable cycle at mu=-0\.5 from the kick: .*: nothing to continue from "):
+        run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o3", workers=2, progress=lambda m: None)
 
 
 def test_bad_paths_are_named_errors(ref, tmp_path):
