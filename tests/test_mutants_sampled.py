@@ -548,6 +548,27 @@ def test_a_release_ends_once_the_motion_has_left_the_held_orbit_by_the_stated_fr
     # orbit, the motion takes a few periods for that)
     first_out = next(k for k, a in enumerate(full.release_amplitudes) if abs(a - short.A1) > 0.05 * short.A1)
     assert first_out >= 2 and n == first_out + 1
+    # but never before two periods (one period's amplitude is no departure to judge by), however
+    # small the fraction (seed 11: cut after three)
+    at_once = ev.evaluate(EvalRequest(-0.5, 1.01 * A_u, 0.0, 1.0, release=12, release_until=1e-9))
+    assert at_once.release_amplitudes == pytest.approx(full.release_amplitudes[:2])
+
+
+def test_a_requests_own_gate_decides_when_it_has_settled_each_tolerance_its_own(hopf_fmu):
+    """EvalRequest.gate = (window, tol_amplitude, tol_omega, max_time) replaces the rig's [measure]
+    gate for that run (the open-loop runs' gate): an omega tolerance no period estimate can meet keeps
+    the run going to max_time whatever the amplitude tolerance (seed 11: the request's tol_omega was
+    dropped for the rig's, and the run settled)."""
+    cfg = RigConfig.from_toml(HOPF_RIG)
+    ev = Evaluator(Rig(cfg, str(hopf_fmu), str(extract_cached(hopf_fmu))))
+    kick = dict(control=False, kick=True)
+    loose = ev.evaluate(EvalRequest(-0.5, 0.0, 0.0, 1.0, gate=(4, 1.0, 1.0, 40.0), **kick))
+    strict_omega = ev.evaluate(EvalRequest(-0.5, 0.0, 0.0, 1.0, gate=(4, 1.0, 1e-9, 40.0), **kick))
+    strict_amplitude = ev.evaluate(EvalRequest(-0.5, 0.0, 0.0, 1.0, gate=(4, 1e-12, 1.0, 40.0), **kick))
+    assert loose.settled and loose.sim_time < 20.0
+    assert cfg.measure.tol_omega >= 1e-4  # the rig's own omega tolerance would let the run settle
+    assert not strict_omega.settled and strict_omega.sim_time == pytest.approx(40.0)
+    assert not strict_amplitude.settled and strict_amplitude.sim_time == pytest.approx(40.0)
 
 
 # ---- survivors of the seed-5 sample (session 7) ------------------------------------------------
