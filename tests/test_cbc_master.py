@@ -212,13 +212,18 @@ def test_smoke_tyre_fmu_has_an_unstable_orbit_below_the_critical_speed(tyre_fmu,
     assert math.isfinite(p.records["full_sliding"]) and p.records["full_sliding"] == 0.0
 
 
-def test_dask_cluster_gives_the_same_results_as_serial(hopf_fmu):
+def test_dask_cluster_gives_the_same_results_as_serial(hopf_fmu, tmp_path):
     """Both kinds of work a cluster takes: batches of evaluations, and the open-loop sweep's chains
-    (state-dependent runs, each on one worker's instance), with the same numbers and costs as serial."""
+    (state-dependent runs, each on one worker's instance), with the same numbers and costs as serial.
+    The FMU is the one given (as by --fmu), not the rig file's [fmu] path, which names none here: the
+    workers must be handed it (seed 11: a submit without the path fell back to the rig file's)."""
     distributed = pytest.importorskip("distributed", reason="optional extra: pip install 'shimmy-cbc[cluster]'")
     from cbc_master.continuation import open_loop_sweep
 
-    cfg = RigConfig.from_toml(EXAMPLE / "hopf_oscillator.rig.toml")
+    rig = tmp_path / "hopf.rig.toml"
+    rig.write_text((EXAMPLE / "hopf_oscillator.rig.toml").read_text().replace(
+        'path = "HopfOscillator.fmu"', 'path = "not-here.fmu"', 1))
+    cfg = RigConfig.from_toml(rig)
     reqs = [EvalRequest(-0.5, a, 0.0, 6.5) for a in (0.4, 0.5, 0.6)]
 
     def work(service):

@@ -301,8 +301,9 @@ def test_extraction_is_keyed_by_content_and_done_once(hopf_fmu, tmp_path, monkey
 
 # ---- workers and the command line's study --------------------------------------------------------
 def test_a_pool_of_workers_gives_the_results_of_the_serial_service(hopf_fmu, tmp_path):
-    """An EvalRequest fully determines its EvalResult (evaluation.py): in a worker as here."""
-    cfg = example_cfg(hopf_fmu)
+    """An EvalRequest fully determines its EvalResult (evaluation.py): in a worker as here. The
+    workers run the FMU the service was given (as by --fmu), not the rig file's, which names none here."""
+    cfg = example_cfg(tmp_path / "not-here.fmu")
     reqs = [EvalRequest(-0.5, 0.5, 0.0, 6.3, kick=True, gate=(4, 1e-5, 1e-4, 2.0)),
             EvalRequest(-0.45, 0.4, 0.0, 6.3, gate=(4, 1e-5, 1e-4, 1.5))]
     serial = EvaluationService(cfg, hopf_fmu)
