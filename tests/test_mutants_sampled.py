@@ -15,7 +15,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from cbc_master.continuation import _response
+from cbc_master.continuation import _noise, _response
 from cbc_master.correctors import Problem, Solution
 from cbc_master.evaluation import EvalRequest, Evaluator
 from cbc_master.fmu import extract_cached
@@ -103,6 +103,18 @@ def test_holds_at_one_target_give_no_response():
     prob = Problem("amplitude", 1.2, 1.0, 0.05, 0.0, 5.0, None, (0.0, 2.0))
     sol = Solution(1.0, "bracket", bracket=((1.0, held(1.0)), (1.0, held(1.1)), 0.5))
     assert _response(fake_service(1e-4), prob, sol, held(1.0), 1.0, 0.0) == ("undetermined", "")
+
+
+
+def test_the_noise_a_release_is_judged_against_is_the_holds_spread_at_least_the_rigs_scatter():
+    """continuation._noise: the hold's own spread, never below certificate_noise x A1; a hold that did
+    not settle has no spread (NaN), and then the rig's scatter alone counts (seed 11: the NaN was
+    passed on, and such a release decided nothing)."""
+    svc = fake_service(0.01)
+    assert _noise(svc, held(0.5, spread=0.02)) == 0.02
+    assert _noise(svc, held(0.5, spread=0.001)) == pytest.approx(0.005)
+    assert _noise(svc, held(-0.5, spread=0.0)) == pytest.approx(0.005)
+    assert _noise(svc, held(0.5, spread=math.nan)) == pytest.approx(0.005)
 
 
 # ---- the rig's record and plant-torque outputs (tyre: a Boolean and real outputs) ----------------
