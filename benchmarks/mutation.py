@@ -59,6 +59,9 @@ Cost (2 cores, mutmut 3.10, commit a2f5f99): generating the 5071 mutants ~75 s, 
 ~4 min, then ~60-150 mutants/min while the cheap ones last; after 28 min 3581 were done and the rest
 (the FMU-path functions, several seconds of simulation per mutant) would have taken well over the
 40 minutes aimed at, so a complete run is a job of 1-2 hours. Re-test chosen mutants with --keep NAME ...
+A sample of 200 at 2c24a1e (session 10, seed 11, --max-children 2): generation, stats and clean run
+~19 min, the 200 mutants 69 min (the last 16, of measure.py and evaluation.py, ~25 min), the
+fixture-sharing re-test of its 20 survivors ~16 min: about 1 h 45 min in all.
 
 Test selection: a FAST subset (each test at most a few seconds): TESTS below, plus
 tests/test_mutation_survivors.py and every tests/test_mutants_*.py, copied from the working tree
