@@ -658,3 +658,23 @@ def test_evaluation_setups_that_cannot_be_had_are_named_option_errors(hopf_fmu, 
     monkeypatch.setitem(sys.modules, "dask.distributed", None)  # as if the cluster extra were not installed
     with pytest.raises(ServiceSetupError, match=r"pip install 'shimmy-cbc\[cluster\]'"):
         EvaluationService(cfg, hopf_fmu, None, scheduler="tcp://127.0.0.1:8786")
+
+
+def test_a_failed_initialisation_call_is_named_with_the_fmus_own_words(hopf_fmu, monkeypatch):
+    """PlantFMU.instantiate: an FMU that refuses setupExperiment (or the initialisation mode calls)
+    gives an FMUStepError naming that call and the status, not fmpy's bare exception (seed 11: the
+    call's name in the message was not checked)."""
+    from fmpy.fmi1 import FMICallException
+    from fmpy.fmi2 import FMU2Slave
+
+    for call in ("setupExperiment", "enterInitializationMode", "exitInitializationMode"):
+        def refuse(self, *args, _call=call):
+            raise FMICallException(f"fmi2{_call[0].upper()}{_call[1:]}", 3)
+
+        with monkeypatch.context() as m:
+            m.setattr(FMU2Slave, call, refuse)
+            plant = PlantFMU(hopf_fmu)
+            with pytest.raises(FMUStepError, match=rf"^{call} failed at t=0 s: fmi2\w+ failed with status 3 "
+                                                   r"\(error\)\.$"):
+                plant.instantiate()
+            plant.close()
