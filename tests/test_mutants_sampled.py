@@ -105,7 +105,6 @@ def test_holds_at_one_target_give_no_response():
     assert _response(fake_service(1e-4), prob, sol, held(1.0), 1.0, 0.0) == ("undetermined", "")
 
 
-
 def test_the_noise_a_release_is_judged_against_is_the_holds_spread_at_least_the_rigs_scatter():
     """continuation._noise: the hold's own spread, never below certificate_noise x A1; a hold that did
     not settle has no spread (NaN), and then the rig's scatter alone counts (seed 11: the NaN was
