@@ -240,6 +240,11 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         if "start" in reasons:
             raise TraceFailed(f"the unstable branch could not be entered: {reasons['start']} "
                               f"(the stable branch is in {out / 'branch.json'})")
+        if len(new_points) == 1:  # one point is not a branch: a partial result is never a success
+            p0 = new_points[0]
+            raise TraceFailed(f"the unstable branch did not continue from its start ({cfg.parameter}={p0.parameter:.5g}, "
+                              f"A1={p0.A1:.5g}): down: {reasons.get('down')}; up: {reasons.get('up')} "
+                              f"(what was traced is in {out / 'branch.json'})")
         done = meta("ok")
         if not service.rig.tunable:
             progress(f"fixed parameter: {service.cost.restarts} new FMU instances")

@@ -235,6 +235,14 @@ continuation = { corrector = "regression", zero_problem = "control", certificate
     doc = json.loads((tmp_path / "out" / "noise_study.json").read_text())
     failed, fine = doc["levels"]
     assert failed["status"] == "failed" and "could not be entered" in failed["error"] and failed["points"] == 0
-    assert fine["status"] == "ok" and fine["error"] is None and fine["points"] >= 3
+    # The level-1 trace is a noisy run: how far it gets before a regression finds no root or the parameter leaves
+    # the window depends on the last bits of the BLAS kernel the machine picks (OpenBLAS's Prescott kernel gives
+    # 3 points here, its Haswell/Zen kernel 2), so the claim is what holds for any realisation of the noise: the
+    # row is a success with a branch (the start and at least one continued point), every point on the
+    # independently computed unstable cycle and labelled unstable.
+    assert fine["status"] == "ok" and fine["error"] is None and fine["points"] >= 2
+    for e in fine["errors"]:
+        ref = hopf_reference.cycles(e["parameter"])[0][0]
+        assert abs(e["A1"] - ref) <= 0.03 * ref and e["stability"] != "stable", (e, ref)
     table = (tmp_path / "out" / "noise_study.md").read_text()
     assert "| 100 (trace failed) |" in table and "| 1 |" in table and "Level 100: the trace failed" in table

@@ -364,7 +364,8 @@ def test_the_rig_files_continuation_settings_reach_both_traces(hopf_fmu, tmp_pat
     monkeypatch.setattr(cbc_master.run, "trace", fake_trace)
     cfg = RigConfig.from_toml(rig)
     assert cfg.continuation.arclength is False
-    run_trace(cfg, hopf_fmu, tmp_path / "o", progress=lambda m: None)
+    with pytest.raises(TraceFailed, match="did not continue from its start"):  # the stub traces nothing
+        run_trace(cfg, hopf_fmu, tmp_path / "o", progress=lambda m: None)
     assert [d for d, _ in asked] == [-1, +1]
     for _, kw in asked:
         assert kw["arclength"] is False and kw["max_points"] == 2
@@ -421,3 +422,24 @@ def test_a_trace_that_raises_keeps_the_finished_sweep_in_branch_json(hopf_fmu, t
     cbc = [p for p in doc["points"] if p["branch"] == "cbc"]
     assert sweep and len(sweep) + len(cbc) == len(doc["points"])
     assert [p["note"] for p in cbc] == ["branch start from the stable orbit"]  # entered before the trace raised
+
+
+def test_a_branch_that_never_leaves_its_start_is_a_failure_not_a_success(hopf_fmu, tmp_path, monkeypatch):
+    """One CBC point is not a branch: when neither direction continues from the branch start, the run fails
+    (exit 3 from the CLI) naming both directions' reasons, and branch.json keeps the sweep and the start."""
+    import cbc_master.run
+    from cbc_master import cli as cli_module
+
+    reasons = {-1: "no root near mu=-0.5, A1_target=0.4", +1: "mu left [-0.6, -0.45] (-0.68)"}
+    monkeypatch.setattr(cbc_master.run, "trace", lambda service, start, direction, *a, **kw: ([], reasons[direction]))
+    rig = small_rig(tmp_path, hopf_fmu)
+    with pytest.raises(TraceFailed) as e:
+        run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o", progress=lambda m: None)
+    msg = str(e.value)
+    assert msg.startswith("the unstable branch did not continue from its start (mu=")
+    assert f"down: {reasons[-1]}; up: {reasons[+1]}" in msg
+    doc = json.loads((tmp_path / "o" / "branch.json").read_text())
+    assert doc["meta"]["status"] == "failed" and doc["meta"]["error"] == f"TraceFailed: {msg}"
+    assert [p["note"] for p in doc["points"] if p["branch"] == "cbc"] == ["branch start from the stable orbit"]
+    assert any(p["branch"] == "stable-openloop" for p in doc["points"])
+    assert cli_module.main(["trace", "--rig", str(rig), "--out", str(tmp_path / "o2")]) == 3
