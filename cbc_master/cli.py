@@ -5,10 +5,11 @@ import argparse
 import os
 import sys
 import zipfile
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-from .fmu import PlantFMU, UnusableFMUError, check_usable
-from .rig import RigConfig, RigError, check_rig
+from .fmu import PlantFMU, UnusableFMUError, check_usable, extract_cached
+from .rig import RigConfig, RigError, check_rig, trial_run
 from .rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR
 from .fmu import FMUStepError
 from .journal import JournalError
@@ -48,6 +49,7 @@ def _fmu_path(args, cfg: RigConfig) -> str:
         if "modelDescription.xml" not in z.namelist():
             raise RigError([f"FMU {p}: has no modelDescription.xml"])
     check_usable(p)  # FMI 2.0 co-simulation with a binary for here, or UnusableFMUError before any work
+    extract_cached(p)  # an unwritable FMU cache folder is named here, before a journal is made
     return path
 
 
@@ -89,10 +91,14 @@ def _check_out(out: str) -> None:
 def _check(args) -> int:
     cfg = RigConfig.from_toml(args.rig)
     fmu = _fmu_path(args, cfg)
-    problems = check_rig(cfg, PlantFMU(fmu))
+    plant = PlantFMU(fmu)
+    problems = check_rig(cfg, plant)
     if problems:
         raise RigError(problems)
-    print(f"{args.rig}: fits {fmu}")
+    trial_run(cfg, plant)  # instantiate, start values, initialise, one step, snapshot, terminate: or FMURefused
+    snap = " a state snapshot," if plant.capabilities.can_get_set_state else ""
+    print(f"{args.rig}: fits {fmu} (a trial instance at {cfg.parameter}={cfg.openloop.start:g} with the [start] and "
+          f"[kick] start values: initialised, one step of dt = {cfg.dt:g} s,{snap} terminated)")
     return 0
 
 
@@ -201,19 +207,71 @@ def reference_markdown() -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    from .fmu import defer_interrupts
+
+    previous = defer_interrupts()  # Ctrl-C inside a Python FMU's code is raised when its call returns
+    try:
+        return _run(args)
+    finally:
+        if previous is not None:
+            import signal
+
+            signal.signal(signal.SIGINT, previous)
+
+
+def _run(args) -> int:
+    """The command, its failures as named errors with their exit codes (docs/cli.md)."""
     try:
         if getattr(args, "out", None) is not None:
             _check_out(args.out)
         return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study}[args.cmd](args)
     except (RigError, UnusableFMUError, ServiceSetupError, UsageError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return _error(e, 2, getattr(e, "fix", None))
     except (TraceFailed, FMUStepError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
+        return _error(e, 3, getattr(e, "fix", None))
     except JournalError as e:
         print(f"error: {e}", file=sys.stderr)
         return 4
+    except BrokenProcessPool:
+        return _error("WorkerDied: a worker process ended abruptly while the run waited for it (killed by a "
+                      "signal, or by the out-of-memory killer)", 3,
+                      "continue the run with --resume (finished evaluations are in the journal); with fewer "
+                      "--workers if memory ran out")
+    except OSError as e:
+        return _error(*_os_error(e, getattr(args, "out", None)))
+    except KeyboardInterrupt:
+        return _error("Interrupted: stopped by Ctrl-C (SIGINT)", 130,
+                      "continue the run with --resume (finished evaluations are in the journal)")
+
+
+def _error(message: object, code: int, fix: str | None = None) -> int:
+    """A failure as the user sees it: ``error: <cause>`` (an FMU's log lines below it) and, when known,
+    ``what to change: <fix>`` (taken out of the cause's line when the message also carries it)."""
+    text = str(message)
+    if fix and f" ({fix})" in text.split("\n", 1)[0]:
+        first, sep, rest = text.partition("\n")
+        text = first.replace(f" ({fix})", "", 1) + sep + rest
+    print(f"error: {text}", file=sys.stderr)
+    if fix:
+        print(f"  what to change: {fix}", file=sys.stderr)
+    return code
+
+
+def _os_error(e: OSError, out: str | None = None) -> tuple[str, int, str]:
+    """(message, exit code, what to change) of a file the run could not write or read."""
+    import errno
+
+    where = f" {e.filename}" if e.filename else (f" in {out}" if out else "")
+    cause = e.strerror or str(e)
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return (f"NoSpace: cannot write{where}: {cause}", 3,
+                "free space on that file system (or use another --out), then continue with --resume")
+    if e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        return (f"NotWritable: cannot write{where}: {cause}", 3,
+                "make the folder and its files writable (or use another --out); a finished run can be read "
+                "as it is")
+    return (f"FileError: {where.strip() or 'a file'}: {cause}", 3, "check the file and the folder, then continue "
+            "with --resume")
 
 
 if __name__ == "__main__":

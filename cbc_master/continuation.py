@@ -82,12 +82,54 @@ def _kick_request(p: float, gate) -> EvalRequest:
     return EvalRequest(p, 0.0, 0.0, 1.0, control=False, kick=True, start="continue", gate=gate)
 
 
-def _no_cycle(name: str, p: float, res: EvalResult, alive: float) -> str | None:
-    """Why a kicked run found no stable cycle, or None when it did."""
+#: communication steps below which a period is not resolved (aliased; rig.STEPS_PER_PERIOD refuses less)
+RESOLVED_STEPS = 10
+
+
+def _no_cycle(cfg, p: float, res: EvalResult, alive: float) -> str | None:
+    """Why a kicked run found no stable cycle, or None when it did: the cause read from the run's own
+    evidence (an FMU refusal, periods not resolved by dt, fewer periods than the gate needs within
+    max_time, a motion still drifting, or a kick that came to rest) and what to change, in one line
+    that ends "nothing to continue from (what to change)" (run.TraceFailed reads the fix from there;
+    an FMU's log lines follow on their own lines)."""
     if res.settled and res.A1 > alive:
         return None
-    return (f"no stable cycle at {name}={p:.6g} from the kick: A1={res.A1:.3g} (alive above {alive:g}), "
-            f"settled={res.settled}" + (f"; {res.error}" if res.error else ""))
+    head = (f"no stable cycle at {cfg.parameter}={p:.6g} from the kick: A1={res.A1:.3g} (alive above {alive:g}), "
+            f"settled={res.settled}")
+    err, *log = (res.error or "").splitlines() or [""]  # an FMU's refusal: its call, then its log lines
+    fix = "make the [kick] larger, or move [openloop] start"
+    ol = getattr(cfg, "openloop", None)
+    m = getattr(cfg, "measure", None)
+    dt = getattr(cfg, "dt", None)
+    if err and not err.startswith(("not settled", "no whole period")):  # an FMU call failed
+        head += f"; the FMU refused a call: {err}"
+        fix = "the FMU's log below says why; change the setting it names ([start], [kick], [step] dt)"
+    elif not res.settled and ol is not None and m is not None and dt:
+        need = m.skip + 2 * ol.window
+        T = 2 * math.pi / res.omega if res.periods and res.omega > 0 else math.nan
+        if res.periods == 0:
+            head += f"; no whole period was measured within [openloop] max_time = {ol.max_time:g} s"
+            fix = (f"raise [openloop] max_time (the gate needs {need} periods: [measure] skip + 2 x [openloop] "
+                   f"window), make the [kick] larger, or check that [signals] rate is the rate of [signals] angle")
+        elif T / dt < RESOLVED_STEPS:
+            head += (f"; the measured period, {T:.3g} s, is only {T / dt:.3g} communication steps of dt = {dt:g} s "
+                     "(not resolved: aliased)")
+            fix = f"make [step] dt smaller (at most {T / (2 * RESOLVED_STEPS):.3g} s, 20 steps a period)"
+        elif res.A1 <= alive:  # the kick's motion died away: the kick did not reach the cycle
+            pass
+        elif res.periods < need:
+            head += (f"; only {res.periods} whole period{'s' if res.periods != 1 else ''} of {T:.3g} s fit in "
+                     f"[openloop] max_time = {ol.max_time:g} s, the gate needs {need} ([measure] skip + 2 x "
+                     "[openloop] window)")
+            fix = f"raise [openloop] max_time to at least {1.5 * (need + 1) * T:.3g} s"
+        else:
+            head += (f"; the motion still changed after {res.periods} periods of {T:.3g} s ([openloop] max_time = "
+                     f"{ol.max_time:g} s; tol_amplitude = {ol.tol_amplitude:g}, tol_omega = {ol.tol_omega:g})")
+            fix = ("raise [openloop] max_time or the [openloop] tolerances; or the kick lands near the edge of the "
+                   "cycle's basin: make the [kick] larger, or move [openloop] start")
+    elif err:
+        head += f"; {err}"
+    return f"{head}: nothing to continue from ({fix})" + "".join(f"\n{x}" for x in log if x.strip())
 
 
 def kicked_orbit(service: EvaluationService, p: float) -> tuple[PointRecord | None, str | None]:
@@ -96,7 +138,7 @@ def kicked_orbit(service: EvaluationService, p: float) -> tuple[PointRecord | No
     ol = service.cfg.openloop
     c0 = service.cost.copy()
     res = service.evaluate([_kick_request(p, ol.gate)])[0]
-    why = _no_cycle(service.cfg.parameter, p, res, ol.alive)
+    why = _no_cycle(service.cfg, p, res, ol.alive)
     return (None, why) if why else (_stable_point(p, res, service.cost - c0), None)
 
 
@@ -107,9 +149,9 @@ def _run_chain(runner, chain: SweepChain, step: float, alive: float, bisect: int
     msgs: list[str] = []
     c0 = runner.cost.copy()
     res = runner.evaluate([_kick_request(chain.kick_at, gate)])[0]
-    why = _no_cycle(cfg.parameter, chain.kick_at, res, alive)
+    why = _no_cycle(cfg, chain.kick_at, res, alive)
     if why:
-        return [], [], why, [f"open loop: {why}"]
+        return [], [], why, [f"open loop: {why.splitlines()[0]}"]  # (the FMU's log lines, if any, once: at the end)
     points = [_stable_point(chain.kick_at, res, runner.cost - c0)] if chain.record_kick else []
     msgs.append(f"open loop {cfg.parameter}={chain.kick_at:.4g} (kick): A1={res.A1:.5g} peak={res.peak:.5g} "
                 f"omega={res.omega:.4g}")
@@ -431,8 +473,10 @@ def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: flo
     step = walk_step
     A = stable.A1 - step
     bracket = None
+    walk: list[tuple[float, EvalResult]] = []
     while A > A1_floor:
         r = service.evaluate([EvalRequest(p, A, stable.A0, stable.omega, anchor=anchor, harmonics=K)])[0]
+        walk.append((A, r))
         if r.settled:
             phi = corrector.phi(A, r)
             progress(f"entering unstable branch: A1_target={A:.5g} Phi={phi:+.3g}")
@@ -448,6 +492,9 @@ def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: flo
         else:
             break
     if bracket is None:
+        held = _not_held(service, stable, walk)
+        if held:
+            return None, held
         return None, (f"Phi kept its sign from A1_target={stable.A1 - walk_step:.4g} down to {A:.4g} (no unstable orbit "
                       f"below the stable one at {service.cfg.parameter}={p:.6g})")
     lo_A, hi_A, phi_lo, phi_hi = bracket
@@ -468,6 +515,59 @@ def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: flo
                       "corrector found no root there it accepts")
     return _accept(service, prob, sol, [], corrector, anchor, c0,
                    "branch start from the stable orbit")[0], ""
+
+
+def _not_held(service: EvaluationService, stable: PointRecord, walk: list[tuple[float, EvalResult]]) -> str | None:
+    """Why the walk into the unstable branch says nothing about the plant, from its own evaluations,
+    or None when the held orbits followed their targets (then Phi keeping its sign is the plant's:
+    no unstable orbit below the stable one).
+
+    The evidence: no held orbit settled within [measure] max_time (how many periods were measured,
+    against the gate's skip + 2 windows); or the held orbit stayed where the free stable orbit is
+    (it moved less than a quarter of the way to its target: gains too weak), or moved away from its
+    target (the control feeds the motion: gains of the wrong sign); the control error, read from the
+    control's first harmonic, is then large against the target."""
+    if not walk:
+        return None
+    cfg = service.cfg
+    m = getattr(cfg, "measure", None)
+    name = cfg.parameter
+    settled = [(A, r) for A, r in walk if r.settled]
+    if not settled and m is not None:
+        most = max(r.periods for _, r in walk)
+        need = m.skip + 2 * m.window
+        T = 2 * math.pi / stable.omega if stable.omega > 0 else math.nan
+        return (f"none of the {len(walk)} held orbits entering the unstable branch at {name}={stable.parameter:.6g} "
+                f"settled within [measure] max_time = {m.max_time:g} s (at most {most} whole period"
+                f"{'s' if most != 1 else ''} measured; the gate needs {need}: skip + 2 x window, periods of about "
+                f"{T:.3g} s at the stable orbit): the orbit was never measured, so the walk says nothing about an "
+                "unstable orbit "
+                f"(raise [measure] max_time to at least {1.5 * (need + 1) * T:.3g} s)")
+    if not settled:
+        return None
+    A, r = min(settled, key=lambda x: x[0])  # the lowest target that was held
+    gap = stable.A1 - A
+    if not (gap > 0 and math.isfinite(r.A1)):
+        return None
+    follow = (stable.A1 - r.A1) / gap  # 1: on the target; 0: where the free orbit is; < 0: pushed away
+    if follow >= 0.25:
+        return None
+    kp, kd = getattr(cfg, "kp", math.nan), getattr(cfg, "kd", math.nan)
+    unsettled = len(walk) - len(settled)
+    ce = (f"; control error {r.control_error:+.3g}, {abs(r.control_error) / A:.3g} x the target"
+          if math.isfinite(r.control_error) and A > 0 else "")
+    seen = (f"at {name}={stable.parameter:.6g}, A1_target={A:.4g} the held orbit had A1={r.A1:.4g}, the free "
+            f"stable orbit's is {stable.A1:.4g}{ce}" + (f"; {unsettled} of {len(walk)} holds did not settle"
+                                                       if unsettled else ""))
+    if follow < 0:
+        return (f"the held orbit did not follow its target, the control pushed it away ({seen}): the [control] gains "
+                f"kp = {kp:g}, kd = {kd:g} have the wrong sign for this plant, so the walk says nothing about an "
+                "unstable orbit (change the sign of the gains, kd first; or [step] dt if it is large against the "
+                "period)")
+    return (f"the held orbit did not follow its target, it moved only {100 * follow:.2g} % of the way ({seen}): "
+            f"the [control] gains kp = {kp:g}, kd = {kd:g} are too weak to hold it, so the walk says nothing about an "
+            "unstable orbit (make the gains larger, e.g. 10 x; or [step] dt smaller if it is large against the "
+            "period)")
 
 
 def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, anchor: Anchor,

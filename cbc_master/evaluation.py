@@ -120,10 +120,26 @@ class EvalResult:
         return cls(False, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, {}, sim_time, wall_time, 0, message)
 
 
+def _ignore_interrupts_in_worker() -> None:
+    """A pool worker (a child process of the master) ignores SIGINT: Ctrl-C reaches the whole process
+    group, and the master, not each worker, ends the run (raised inside a Python FMU's code the
+    interrupt would become a failed evaluation sent back as a result)."""
+    import multiprocessing
+    import signal
+    import threading
+
+    if multiprocessing.parent_process() is not None and threading.current_thread() is threading.main_thread():
+        try:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        except (ValueError, OSError):
+            pass
+
+
 class Evaluator:
     """Runs requests on one rig; keeps a small cache of anchor snapshots (per process)."""
 
     def __init__(self, rig: Rig, cache_size: int = 6):
+        _ignore_interrupts_in_worker()
         self.rig = rig
         self._anchors: OrderedDict[Anchor, object] = OrderedDict()
         self.cache_size = cache_size

@@ -35,6 +35,48 @@ _LIVE: "weakref.WeakSet[PlantFMU]" = weakref.WeakSet()
 _LIBRARIES: dict[str, ctypes.CDLL] = {}
 _IDS = itertools.count()
 
+# Ctrl-C and FMUs that run Python in this interpreter (pythonfmu): a KeyboardInterrupt raised inside the
+# FMU's own code is caught there and becomes an FMI error status, a failed evaluation that would be
+# journaled as a result. With :func:`defer_interrupts` installed (the command line does), SIGINT during
+# an FMU call is held until the call returns and raised then, in the master's code.
+_IN_FMU = 0
+_PENDING_INTERRUPT = False
+
+
+def _on_sigint(signum, frame) -> None:
+    global _PENDING_INTERRUPT
+    if _IN_FMU and not _PENDING_INTERRUPT:
+        _PENDING_INTERRUPT = True  # raised once the FMU call returns (a second Ctrl-C raises at once)
+        return
+    raise KeyboardInterrupt
+
+
+def defer_interrupts():
+    """Install the SIGINT handler above (in the main thread; a no-op elsewhere); returns the handler it
+    replaced (for signal.signal, to restore it), or None."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        return signal.signal(signal.SIGINT, _on_sigint)
+    return None
+
+
+class _fmu_code:
+    """Context of an FMU call: SIGINT is deferred to its end (see _on_sigint)."""
+
+    def __enter__(self):
+        global _IN_FMU
+        _IN_FMU += 1
+
+    def __exit__(self, *exc):
+        global _IN_FMU, _PENDING_INTERRUPT
+        _IN_FMU -= 1
+        if _PENDING_INTERRUPT and not _IN_FMU:
+            _PENDING_INTERRUPT = False
+            raise KeyboardInterrupt
+        return False
+
 
 def _route_log(env, instance, status, category, message) -> None:
     name = instance.decode(errors="replace") if instance else ""
@@ -73,17 +115,75 @@ def _close_all() -> None:
             fin()
 
 
-class FMUStepError(RuntimeError):
-    """An FMI call returned a non-OK status; ``log`` holds the FMU's messages."""
+def log_summary(log: list[str], limit: int = 5) -> list[str]:
+    """The FMU's own log lines worth showing a user, one line each: its warnings and errors (all its
+    lines when it gave none), the last ``limit`` of them, without the internal tracebacks a Python FMU
+    logs (such a message becomes its last line, the exception, and is dropped when another error line
+    of the log says the same)."""
+    def status(m: str) -> int:
+        try:
+            return int(m[1:m.index("]")])
+        except ValueError:
+            return 0
 
-    def __init__(self, message: str, log: list[str]):
-        super().__init__(message + ("\n  FMU log: " + "\n  FMU log: ".join(log[-5:]) if log else ""))
+    lines: list[tuple[int, str, bool]] = []
+    for m in log:
+        head, sep, body = m.partition(": ")
+        parts = [x.rstrip() for x in body.splitlines() if x.strip()] if sep else [m]
+        if not parts:
+            continue
+        trace = parts[0].startswith("Traceback (most recent call last)")
+        text = parts[-1].strip() if trace else " ".join(x.strip() for x in parts)
+        lines.append((status(m), f"{head}: {text}" if sep else text, trace))
+    errors = [x for x in lines if x[0] >= 1]
+    chosen = errors or lines
+    plain = [t for _, t, tr in chosen if not tr]
+    out = []
+    for s_, t, tr in chosen:
+        if tr:  # the exception of a traceback: only when no other line carries its message
+            msg = t.split(": ", 1)[-1].split(": ", 1)[-1]
+            if any(msg in p_ for p_ in plain):
+                continue
+        if t not in out:
+            out.append(t)
+    return out[-limit:]
+
+
+class FMUStepError(RuntimeError):
+    """An FMI call returned a non-OK status; ``log`` holds the FMU's messages (all of them; the
+    message shows :func:`log_summary`'s lines, once). ``fix``: what to change, when it is known."""
+
+    def __init__(self, message: str, log: list[str], fix: str | None = None):
+        self.call = message
         self.log = list(log)
+        self.fix = fix
+        shown = log_summary(self.log)
+        super().__init__(message + ("\n  FMU log: " + "\n  FMU log: ".join(shown) if shown else ""))
+
+    def __reduce__(self):  # rebuilt from its parts in the process that receives it (a pool's parent)
+        return (type(self), (self.call, self.log, self.fix))
+
+
+class FMURefused(FMUStepError):
+    """The FMU could not be brought up: its binary does not load, it refused to make an instance
+    (a GUID that does not match its binary, ...), or refused the start values or initialisation."""
 
 
 class UnusableFMUError(ValueError):
     """An FMU this master cannot drive, named before any work is done: not FMI 2.0 co-simulation,
     a model description that does not parse or validate, or no binary for this platform."""
+
+
+class FMUCacheError(UnusableFMUError):
+    """The folder the FMU is extracted into (SHIMMY_FMU_CACHE, else ~/.cache/shimmy-cbc/fmu) cannot be
+    written; ``fix``: what to change."""
+
+    def __init__(self, message: str, fix: str):
+        super().__init__(message)
+        self.fix = fix
+
+    def __reduce__(self):
+        return (type(self), (str(self), self.fix))
 
 
 DRIVES = "this master drives FMI 2.0 co-simulation FMUs"
@@ -138,12 +238,22 @@ def extract_cached(fmu_path: str | Path, cache_root: str | Path | None = None) -
     root = Path(cache_root or os.environ.get("SHIMMY_FMU_CACHE", Path.home() / ".cache" / "shimmy-cbc" / "fmu"))
     target = root / f"{fmu_path.stem}-{digest}"
     if not (target / "modelDescription.xml").exists():
+        import shutil
+
         tmp = root / f".{target.name}.{os.getpid()}"
-        extract(str(fmu_path), str(tmp))
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            extract(str(fmu_path), str(tmp))
+        except OSError as e:  # an unwritable or full cache folder: named, and no half extraction left
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise FMUCacheError(f"FMUCacheNotWritable: the FMU cache folder {root}, where the FMU is extracted "
+                                f"before it runs, cannot be written ({e.strerror or e})",
+                                fix="make that folder writable (or free space there), or set SHIMMY_FMU_CACHE to "
+                                    "a writable folder") from None
         try:
             tmp.rename(target)
-        except OSError:  # another process won the race
-            pass
+        except OSError:  # another process won the race: its copy is the same
+            shutil.rmtree(tmp, ignore_errors=True)
     return target
 
 
@@ -178,30 +288,79 @@ class PlantFMU:
     # ---- life cycle -----------------------------------------------------------------------------
     def _call(self, what: str, fn, *args):
         try:
-            return fn(*args)
+            with _fmu_code():
+                return fn(*args)
         except FMICallException as e:
             raise FMUStepError(f"{what} failed at t={self.time:.6g} s: {e}", self.log) from None
 
     def instantiate(self, parameters: dict[str, float | int | bool] | None = None, start_time: float = 0.0) -> None:
         """Instantiate, set start parameters, initialise (the log starts afresh)."""
+        if self._slave is not None:  # an instance whose initialisation was refused: free it first
+            self.close()
         self.log.clear()
-        self._slave = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzip_dir),
-                                modelIdentifier=self.md.coSimulation.modelIdentifier,
-                                instanceName=self.instance_name)
-        self._slave.instantiate(callbacks=_callbacks(), loggingOn=True)
+        lib = f"binaries/{platform}/{self.md.coSimulation.modelIdentifier}{sharedLibraryExtension}"
+        cwd = os.getcwd()  # (fmpy changes into the binary's folder and stays there when loading fails)
+        try:
+            with _fmu_code():
+                slave = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzip_dir),
+                                  modelIdentifier=self.md.coSimulation.modelIdentifier,
+                                  instanceName=self.instance_name)
+        except Exception as e:  # fmpy: a bare Exception around the loader's OSError
+            cause = str(e.__context__ or e)
+            cause = cause.split(f"{sharedLibraryExtension}: ", 1)[-1] if sharedLibraryExtension in cause else cause
+            raise FMURefused(f"FMU {self.path.name}: its binary {lib} does not load here: {cause}", self.log,
+                             fix=f"use an FMU with a working binary for {platform} (rebuild or re-export it "
+                                 "for this platform)") from None
+        finally:
+            os.chdir(cwd)
+        try:
+            with _fmu_code():
+                slave.instantiate(callbacks=_callbacks(), loggingOn=True)
+        except Exception:  # fmpy: "Failed to instantiate model" (fmi2Instantiate returned NULL)
+            raise FMURefused(f"FMU {self.path.name}: fmi2Instantiate refused to make an instance", self.log,
+                             fix="the FMU's log says why; a GUID in modelDescription.xml that does not match "
+                                 "its binary means the file was edited or mixed up: re-export the FMU") from None
+        self._slave = slave
         _LIVE.add(self)
         _LIBRARIES.setdefault(str(self._slave.dll._name), self._slave.dll)
         # start values go in before fmi2EnterInitializationMode: the one window in which FMI 2.0 lets an
         # importer set every kind of start value (parameters, inputs, outputs/locals with initial
         # exact or approx; "approx" ones may not be set in initialisation mode)
-        if parameters:
-            self.set(parameters)
-        self._call("setupExperiment", self._slave.setupExperiment, None, start_time)
-        self._call("enterInitializationMode", self._slave.enterInitializationMode)
-        self._call("exitInitializationMode", self._slave.exitInitializationMode)
+        fix = ("change the start values or parameter the FMU refuses ([start], [kick] start, [parameter] range; "
+               "its log names them)")
+        try:
+            if parameters:
+                self.set(parameters)
+            self._call("setupExperiment", self._slave.setupExperiment, None, start_time)
+            self._call("enterInitializationMode", self._slave.enterInitializationMode)
+            self._call("exitInitializationMode", self._slave.exitInitializationMode)
+        except FMUStepError as e:
+            raise FMURefused(e.call, self.log, fix=fix) from None
         self.time = start_time
         if any("[3]" in m or "[4]" in m for m in self.log):
-            raise FMUStepError("initialisation reported an error", self.log)
+            raise FMURefused("initialisation reported an error", self.log, fix=fix)
+
+    def trial(self, parameters: dict[str, float | int | bool], input_vr: int, value: float, dt: float) -> None:
+        """Bring the FMU up once as a run would, and down again: instantiate, start values,
+        initialise, one step of ``dt`` with ``value`` on the input, a state snapshot (taken, restored,
+        serialised and read back, as far as declared), terminate. Raises :class:`FMUStepError` with
+        the FMU's own log on any refusal. Why: an FMU that cannot do this fails every run."""
+        try:
+            self.instantiate(parameters)
+            self.set_reals([input_vr], [float(value)])
+            self.do_step(dt)
+            if self.capabilities.can_get_set_state:
+                st = self.get_state()
+                self.set_state(st)
+                if self.capabilities.can_serialize_state:
+                    again = self.deserialize_state(self.serialize_state(st), st[1])
+                    self.free_state(again)
+                self.free_state(st)
+            self._call("terminate", self._slave.terminate)
+            self._slave.fmi2FreeInstance(self._slave.component)  # (terminated: close would terminate again)
+            self._slave = None
+        finally:
+            self.close()
 
     def close(self) -> None:
         if self._slave is not None:

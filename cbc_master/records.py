@@ -277,14 +277,54 @@ def write_branch(points: list[PointRecord], out_dir: str | Path, stem: str = "br
     return csv_path, json_path
 
 
+def _branch_state(path: Path) -> tuple[str, int] | None:
+    """(status, number of points) of a branch.json; None if there is none, ("unreadable", 0) if damaged."""
+    if not path.exists():
+        return None
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        return str(doc.get("meta", {}).get("status")), len(doc["points"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return "unreadable", 0
+
+
+def write_run_branch(points: list[PointRecord], out_dir: str | Path, meta: dict,
+                     stem: str = "branch") -> tuple[Path, str]:
+    """A run's branch files, never replacing a more complete branch: returns (the .json written, a note
+    on what was kept, "" when nothing was).
+
+    Why: a failed run (a resume that breaks early, a damaged journal) must not empty or shrink a
+    finished branch. A run that ends "ok" replaces anything (its journal was checked against the rig
+    file and FMU); a failed one replaces only a failed branch with no more points (or none), and is
+    otherwise written beside it as ``<stem>.failed.csv``/``.json``. When ``<stem>`` itself is written,
+    an older ``<stem>.failed.*`` (a less complete attempt) is removed."""
+    out_dir = Path(out_dir)
+    main = out_dir / f"{stem}.json"
+    old = _branch_state(main)
+    if meta.get("status") != "ok" and old is not None and not (old[0] not in ("ok", "unreadable")
+                                                               and old[1] <= len(points)):
+        _, json_path = write_branch(points, out_dir, f"{stem}.failed", meta)
+        what = f"status {old[0]}, {old[1]} points" if old[0] != "unreadable" else "which cannot be read"
+        return json_path, (f"{main.name} keeps the earlier, more complete branch ({what}); this failed run's "
+                           f"{len(points)} points are in {json_path.name}")
+    _, json_path = write_branch(points, out_dir, stem, meta)
+    for beside in (out_dir / f"{stem}.failed.csv", out_dir / f"{stem}.failed.json"):
+        beside.unlink(missing_ok=True)
+    return json_path, ""
+
+
 def write_atomic(path: Path, text: str) -> Path:
     """Write via a temporary file and a rename: a reader (or a kill) never sees half a file."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", newline="", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, a kill signal: no half-written temporary file is left behind
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

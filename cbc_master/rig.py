@@ -179,7 +179,70 @@ def check_rig(cfg: RigConfig, fmu: PlantFMU) -> list[str]:
         settable(st.separatrix_start, "[study] separatrix_start")
     if not fmu.capabilities.can_handle_variable_step:
         problems.append("FMU cannot handle variable communication steps (the master may shorten steps)")
+    problems += timing_problems(cfg, fmu)
     return problems
+
+
+#: communication steps a period needs at least to be measured (first harmonics, zero crossings of the rate)
+STEPS_PER_PERIOD = 10
+#: the longest communication step, as a multiple of the FMU's default step, a rig may ask for
+DEFAULT_STEP_FACTOR = 10.0
+
+
+def default_step(fmu: PlantFMU) -> float | None:
+    """The FMU's DefaultExperiment stepSize (None when it declares none)."""
+    md = getattr(fmu, "md", None)  # (a stand-in for an FMU may carry only its variables)
+    de = getattr(md, "defaultExperiment", None)
+    try:
+        h = float(de.stepSize) if de is not None and de.stepSize is not None else None
+    except (TypeError, ValueError):
+        return None
+    return h if h is not None and math.isfinite(h) and h > 0 else None
+
+
+def timing_problems(cfg: RigConfig, fmu: PlantFMU) -> list[str]:
+    """What the step and the time-outs make impossible, known before anything runs: a communication
+    step far beyond the FMU's default step, and a max_time too short for the steady-state gate's
+    periods (skip + 2 windows) even if each period were only STEPS_PER_PERIOD steps long."""
+    problems = []
+    h = default_step(fmu)
+    if h is not None and cfg.dt > DEFAULT_STEP_FACTOR * h * (1 + 1e-9):
+        problems.append(f"[step] dt={cfg.dt:g} s: more than {DEFAULT_STEP_FACTOR:g} x the FMU's default step "
+                        f"({h:g} s, DefaultExperiment stepSize): orbits are not resolved at that step; "
+                        f"use dt <= {DEFAULT_STEP_FACTOR * h:g} s (the FMU's own {h:g} s is safe)")
+    m, ol = cfg.measure, cfg.openloop
+    for section, window, max_time in (("[measure]", m.window, m.max_time), ("[openloop]", ol.window, ol.max_time)):
+        need = m.skip + 2 * window
+        shortest = need * STEPS_PER_PERIOD * cfg.dt
+        if max_time < shortest:
+            problems.append(f"{section} max_time={max_time:g} s: shorter than the steady-state gate's {need} periods "
+                            f"([measure] skip + 2 x {section} window) could ever take ({shortest:g} s even at "
+                            f"{STEPS_PER_PERIOD} steps of dt = {cfg.dt:g} s a period); use max_time >= {shortest:g} s, "
+                            f"or a smaller window")
+    return problems
+
+
+def trial_values(cfg: RigConfig) -> dict[str, float]:
+    """The start values of the trial instance: the kick's cold start at [openloop] start."""
+    return {**cfg.start, **cfg.kick.start, cfg.parameter: cfg.openloop.start}
+
+
+def trial_run(cfg: RigConfig, fmu: PlantFMU) -> None:
+    """Bring the FMU up once as the open-loop sweep's kick does (:meth:`PlantFMU.trial`): instantiate,
+    the [start] and [kick] start values at [openloop] start, initialise, one step of dt with the kick's
+    input (its pulse torque, else 0), a state snapshot where declared, terminate. A refusal raises
+    :class:`~cbc_master.fmu.FMURefused` naming the call, with the FMU's own log lines."""
+    from .fmu import FMURefused, FMUStepError
+
+    torque = cfg.kick.pulse.torque if cfg.kick.pulse is not None else 0.0
+    try:
+        fmu.trial(trial_values(cfg), fmu.vr(cfg.input), torque, cfg.dt)
+    except FMUStepError as e:
+        where = (f"the trial instance ({cfg.parameter}={cfg.openloop.start:g} with the [start] and [kick] start "
+                 f"values, one step of dt = {cfg.dt:g} s)")
+        fix = e.fix or ("the FMU refused a call a run makes at its start: its log says why (a step the FMU cannot "
+                        "take: change [step] dt)")
+        raise FMURefused(f"{where}: {e.call}", e.log, fix=fix) from None
 
 
 class Rig:

@@ -564,7 +564,10 @@ def parse_rig(doc: dict, source: str = "<dict>") -> RigFile:
         rig = RigFile.model_validate(doc)
     except ValidationError as e:
         raise RigError(_messages(e, source)) from None
-    rig.with_quick()  # the --quick variant must be valid too
+    try:
+        rig.with_quick()  # the --quick variant must be valid too
+    except RigError as e:  # named by the file it is in, like every other problem of that file
+        raise RigError([f"{source}: {p}" for p in e.problems]) from None
     return rig
 
 

@@ -17,15 +17,48 @@ from typing import Callable
 
 from .continuation import branch_entry, kicked_orbit, open_loop_sweep, trace
 from .correctors import Corrector
-from .journal import Journal
+from .journal import Journal, JournalError
 from .plots import bifurcation_plot
-from .records import PointRecord, write_branch
-from .rig import RigConfig, RigError
+from .records import PointRecord, write_branch, write_run_branch
+from .fmu import PlantFMU
+from .rig import RigConfig, RigError, trial_run
 from .service import Cost, EvaluationService, start_workers
 
 
 class TraceFailed(RuntimeError):
-    """The trace found nothing to report (no stable cycle from the kick, ...): never a success."""
+    """The trace found nothing to report (no stable cycle from the kick, ...): never a success.
+    ``fix``: what to change, when the diagnosis knows it (it is also the message's last parenthesis)."""
+
+    def __init__(self, message: str, fix: str | None = None):
+        super().__init__(message)
+        self.fix = fix if fix is not None else _trailing_fix(message)
+
+    def __reduce__(self):
+        return (type(self), (str(self), self.fix))
+
+
+#: the words after which a diagnosis puts what to change, in parentheses (continuation's messages)
+_FIX_AFTER = ("nothing to continue from (", "says nothing about an unstable orbit (")
+
+
+def _trailing_fix(message: str) -> str | None:
+    """What to change, from a diagnosis that ends ``... nothing to continue from (<fix>)`` (its first
+    line; the FMU's log lines may follow), or None."""
+    first = message.splitlines()[0] if message else ""
+    for marker in _FIX_AFTER:
+        i = first.rfind(marker)
+        if i >= 0:
+            inner = first[i + len(marker):]
+            depth, end = 1, None
+            for j, ch in enumerate(inner):
+                depth += ch == "("
+                depth -= ch == ")"
+                if depth == 0:
+                    end = j
+                    break
+            if end is not None:
+                return inner[:end]
+    return None
 
 
 def stderr_progress(msg: str) -> None:
@@ -154,28 +187,60 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         from .correctors import make_corrector
 
         corrector = make_corrector(cfg.continuation.corrector, cfg.continuation)
-    journal = Journal(out / "journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"))
     expected = {"rig": cfg.fingerprint(), "fmu": fmu_fingerprint(fmu), "corrector": corrector.name}
-    for problem in journal.problems:
-        progress(f"journal: {problem}")
-    first = journal.find("meta")
+    # every journal line carries these short fingerprints: a damaged meta line is rebuilt when they match
+    stamp = {"rig": expected["rig"][:16], "fmu": expected["fmu"]["sha256"][:16], "corrector": corrector.name}
+    journal = Journal(out / "journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"), stamp)
     try:
-        if first is None:
-            if journal.entries:
-                raise RigError([f"--resume into {out}: the journal has no meta line, so what it holds cannot be "
-                                "checked; start anew with --overwrite"])
+        for line in journal.notes + journal.problems:
+            progress(f"journal: {line}")
+        settings = cfg.file.model_dump(mode="json")
+        meta_line = {"kind": "meta", **expected, "fmu_path": str(fmu), "rig_settings": settings}
+        first = journal.find("meta")
+        if first is not None and not journal.holds_work and any(first.get(k) != v for k, v in expected.items()):
+            journal.restart()  # the meta line of a run with other settings that finished nothing: nothing to keep
+            first = None
+            progress("journal: held only the meta line of a run with other settings that finished no work; "
+                     "started anew")
+        if first is None and journal.holds_work:  # the meta line is damaged or lost: check the entries' own
+            unstamped, others = journal.stamps_of_work()
+            if unstamped:
+                raise JournalError(f"--resume into {out}: the journal has no intact meta line and {unstamped} of its "
+                                   "entries carry no fingerprint (format 1, written before checksums), so what it "
+                                   "holds cannot be checked against this rig file and FMU: start anew with "
+                                   "--overwrite, or resume with the master version that wrote it")
+            if others:
+                names = {"rig": "rig settings (fingerprint)", "fmu": "plant FMU (file hash)", "corrector": "corrector"}
+                raise RigError([f"--resume into {out}: the journal's meta line is damaged and its intact entries "
+                                "were made with other settings; resume with the ones they were made with, or start "
+                                "anew with --overwrite",
+                                *(f"{names.get(k, k)}: entries {o.get(k) if isinstance(o, dict) else o!r}, now {v!r}"
+                                  for o in others for k, v in stamp.items()
+                                  if not isinstance(o, dict) or o.get(k) != v)])
+            journal.append(meta_line)
+            n = sum(e["kind"] != "meta" for e in journal.entries)
+            progress(f"journal: no intact meta line; rebuilt from the rig file and FMU, which match the "
+                     f"fingerprints of its {n} intact entries")
+        elif first is None:
+            stray = sorted(p.name for p in out.glob("branch.*"))
             if overwrite:
-                for old in out.glob("branch.*"):
-                    old.unlink()
-            journal.append({"kind": "meta", **expected, "fmu_path": str(fmu),
-                            "rig_settings": cfg.file.model_dump(mode="json")})
+                for name in stray:
+                    (out / name).unlink()
+            elif stray and not journal.existed:
+                raise JournalError(f"{out} holds the branch files of an earlier run ({', '.join(stray)}) but no "
+                                   "journal: pass --overwrite to replace them, or use another --out folder")
+            journal.append(meta_line)
         else:
-            _check_resume(first, expected, out, cfg.file.model_dump(mode="json"))
+            _check_resume(first, expected, out, settings)
+            known = len(journal.problems)
+            journal.drop_foreign()
+            for line in journal.problems[known:]:  # lines stamped by another run: reported like any damage
+                progress(f"journal: {line}")
         if scheduler is None:
             start_workers(cfg, fmu, workers)  # their start-up overlaps this process's own FMU instance's
         service = EvaluationService(cfg, fmu, journal, workers=workers, scheduler=scheduler)
     except BaseException:
-        journal.close()
+        journal.abandon()  # a journal this run made that holds only its meta line would block the rerun
         raise
     c = cfg.continuation
     t0 = time.perf_counter()
@@ -197,12 +262,18 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                 "rig_settings": cfg.file.model_dump(mode="json")}
 
     def no_stable_orbit(failure: str | None) -> TraceFailed:
+        if failure and "nothing to continue from" in failure:  # it names its cause and what to change
+            return TraceFailed(failure)
         return TraceFailed(f"{failure or 'the open-loop sweep found no stable orbit'}: nothing to continue from "
                            "(make the [kick] larger, or move [openloop] start)")
 
     sweep = None
     new_points: list[PointRecord] = []
     try:
+        # the FMU brought up once as the sweep's kick will be (check does the same): a refusal (GUID,
+        # binary, start values, initialisation) stops here with the FMU's own words, once
+        # (its own instance: the service's may hold the anchor states of an earlier run in this process)
+        trial_run(cfg, PlantFMU(service.rig.fmu.path, unzip_dir=service.unzip_dir, instance_name="trial"))
         sweep = _SweepBeside(service, journal, progress)
         if sweep.finished is not None and not sweep.finished[0]:  # serial: fail before the trace, as it is known
             raise no_stable_orbit(sweep.finished[2])
@@ -238,8 +309,10 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
             raise no_stable_orbit(failure)
         points = list(stable) + new_points
         if "start" in reasons:
-            raise TraceFailed(f"the unstable branch could not be entered: {reasons['start']} "
-                              f"(the stable branch is in {out / 'branch.json'})")
+            first, *log = reasons["start"].splitlines() or [""]  # the cause, then an FMU's log lines, if any
+            raise TraceFailed(f"the unstable branch could not be entered: {first} "
+                              f"(the stable branch is in {out / 'branch.json'})" + "".join(f"\n{x}" for x in log),
+                              fix=_trailing_fix(first))
         if len(new_points) == 1:  # one point is not a branch: a partial result is never a success
             p0 = new_points[0]
             raise TraceFailed(f"the unstable branch did not continue from its start ({cfg.parameter}={p0.parameter:.5g}, "
@@ -248,24 +321,44 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         done = meta("ok")
         if not service.rig.tunable:
             progress(f"fixed parameter: {service.cost.restarts} new FMU instances")
-        write_branch(points, out, "branch", done)
+        write_run_branch(points, out, done)  # "ok": replaces any earlier branch files
         plot = cfg.continuation.plot
         bifurcation_plot(points, out / "bifurcation.png", cfg.parameter, plot.scale, plot.unit,
                          marks={"fold (open loop)": lost[0][0] if lost else math.nan})
         progress(f"wrote {out / 'branch.csv'}, {out / 'branch.json'}, {out / 'bifurcation.png'}")
         return done
-    except Exception as e:
-        error = f"{type(e).__name__}: {e}"
+    except BaseException as e:  # Ctrl-C too: what was finished is written, the run is marked failed
+        if isinstance(e, KeyboardInterrupt):  # the pool's workers are ended now, not after their running chains
+            from .service import _POOLS
+
+            for pool in list(_POOLS.values()):
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                    proc.terminate()
+        error = "KeyboardInterrupt: interrupted (Ctrl-C)" if isinstance(e, KeyboardInterrupt) else f"{type(e).__name__}: {e}"
         if not points:  # failed before the branch was put together: keep what was finished of both parts
             try:
-                points = (list(sweep.result()[0]) if sweep is not None else []) + new_points
+                points = (list(sweep.result()[0]) if sweep is not None and not isinstance(e, KeyboardInterrupt)
+                          else []) + new_points
             except Exception:  # the sweep itself failed
                 points = new_points
-        write_branch(points, out, "branch", meta("failed", error))
-        progress(f"trace failed: {error}; what was finished is in {out / 'branch.json'} and the journal")
+        try:
+            written, kept = write_run_branch(points, out, meta("failed", error))  # never shrinks a fuller branch
+            where = f"what was finished is in {written} and the journal" + (f" ({kept})" if kept else "")
+        except OSError as w:  # a full disk, a read-only folder: the journal keeps what was finished
+            where = (f"{out / 'branch.json'} could not be written ({w.strerror or w}); "
+                     "what was finished is in the journal")
+        progress(f"trace failed: {error.splitlines()[0]}; {where}")  # (the error itself is printed once, by the caller)
         raise
     finally:
         if sweep is not None:
             sweep.close()
         service.close()
-        journal.close()
+        try:
+            journal.close()
+        except OSError:  # its last flush on a full disk: the error that stopped the run is the one to report
+            release = getattr(journal, "_release", None)
+            if release is not None:
+                try:
+                    release()
+                except Exception:
+                    pass

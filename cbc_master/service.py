@@ -8,12 +8,14 @@ FMU instance, created on first use.
 from __future__ import annotations
 
 import atexit
+import math
 import multiprocessing as mp
 import os
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
+from fractions import Fraction
 from pathlib import Path
 from typing import Callable
 
@@ -115,34 +117,72 @@ def _chain_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, fn, a
     return fn(runner, *args), runner.cost
 
 
-@dataclass
 class Cost:
     """Plant evaluations and simulated seconds the algorithm used (journal hits included, so a
-    resumed run reports the same costs), wall seconds spent in this process, journal hits."""
+    resumed run reports the same costs), wall seconds spent in this process, journal hits.
 
-    evaluations: int = 0
-    sim_time: float = 0.0
-    wall_time: float = 0.0
-    replayed: int = 0
-    restarts: int = 0   # new FMU instances made to change a fixed parameter
+    Why the simulated seconds are summed exactly (as a fraction; ``sim_time`` is its float): with a
+    pool, evaluations finish in any order, and a float sum depends on the order in its last bits; an
+    exact sum does not, so serial, parallel and resumed runs report the same number to the bit."""
+
+    def __init__(self, evaluations: int = 0, sim_time: float = 0.0, wall_time: float = 0.0, replayed: int = 0,
+                 restarts: int = 0):
+        self.evaluations = evaluations
+        self._sim, self._odd = Fraction(0), 0.0  # finite seconds, exactly; nan/inf apart (they have no fraction)
+        self.add_sim(sim_time)
+        self.wall_time = wall_time
+        self.replayed = replayed
+        self.restarts = restarts  # new FMU instances made to change a fixed parameter
+
+    @property
+    def sim_time(self) -> float:
+        """Simulated seconds: the exact sum, rounded once."""
+        return float(self._sim) + self._odd
+
+    @sim_time.setter
+    def sim_time(self, seconds: float) -> None:
+        self._sim, self._odd = Fraction(0), 0.0
+        self.add_sim(seconds)
+
+    def add_sim(self, seconds: float) -> None:
+        """Add simulated seconds exactly (in any order, the same sum)."""
+        if math.isfinite(seconds):
+            self._sim += Fraction(seconds)
+        else:
+            self._odd += seconds
+
+    def _fields(self) -> tuple:
+        return self.evaluations, self.sim_time, self.wall_time, self.replayed, self.restarts
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Cost) and self._fields() == other._fields()
+
+    def __repr__(self) -> str:
+        return ("Cost(evaluations={}, sim_time={!r}, wall_time={!r}, replayed={}, restarts={})"
+                .format(*self._fields()))
 
     def __sub__(self, other: "Cost") -> "Cost":
-        return Cost(self.evaluations - other.evaluations, self.sim_time - other.sim_time,
-                    self.wall_time - other.wall_time, self.replayed - other.replayed, self.restarts - other.restarts)
+        d = Cost(self.evaluations - other.evaluations, 0.0, self.wall_time - other.wall_time,
+                 self.replayed - other.replayed, self.restarts - other.restarts)
+        d._sim, d._odd = self._sim - other._sim, self._odd - other._odd
+        return d
 
     def copy(self) -> "Cost":
-        return Cost(**asdict(self))
+        c = Cost(self.evaluations, 0.0, self.wall_time, self.replayed, self.restarts)
+        c._sim, c._odd = self._sim, self._odd
+        return c
 
     def count(self, r: EvalResult) -> None:
         """One evaluation's own cost (its anchor's is counted by the service, once)."""
         self.evaluations += 1
-        self.sim_time += r.sim_time
+        self.add_sim(r.sim_time)
         self.restarts += r.restarts
 
     def add_work(self, other: "Cost") -> None:
-        """Another account's evaluations, simulated seconds and restarts (wall time is this process's)."""
+        """Another account's evaluations, simulated seconds and restarts (wall time is this process's).
+        Its seconds as it reports them (rounded once): a sweep's cost taken from the journal adds the same."""
         self.evaluations += other.evaluations
-        self.sim_time += other.sim_time
+        self.add_sim(other.sim_time)
         self.restarts += other.restarts
 
 
@@ -318,7 +358,7 @@ class EvaluationService:
             a = req.anchor if self.rig.tunable else replace(req.anchor, parameter=req.parameter)
             if a not in self._anchors_seen:
                 self._anchors_seen.add(a)
-                self.cost.sim_time += steps_for(a.duration, self.cfg.dt) * self.cfg.dt
+                self.cost.add_sim(steps_for(a.duration, self.cfg.dt) * self.cfg.dt)
         return r
 
     def _finish(self, req: EvalRequest, res: dict, out: list, i: int) -> None:

@@ -15,6 +15,10 @@ Error contract (docs/fmu-hosts.md):
   for such a call (it only knows OK, Discard for ``do_step() == False`` and Fatal); the FMU's own C
   shim (``fmu_src/fmu_shim/``) turns "an error was logged during this call" into fmi2Error.
 * ``do_step`` that cannot continue returns False (fmi2Discard, terminated flag), with the reason logged.
+* FMI 2.0's co-simulation state machine is kept here (``self._mode``, the standard's state names): a
+  call the standard does not allow in the current state is refused like a bad value (logged with
+  status error, nothing changed). A refused ``do_step`` also returns False; the shim tells a refusal
+  (the state is still stepComplete: fmi2Error) from a failed step (stepFailed: fmi2Discard).
 
 The module name is distinctive on purpose: two pythonfmu FMUs whose scripts share a name cannot
 live in one process. pythonfmu re-executes its entry script once per instance, so the FMU's entry
@@ -42,6 +46,28 @@ STATE_FORMAT = "shimmy-tyrecaster-state"
 STATE_VERSION = 1
 V_MIN, V_MAX = 0.01, 30.0    # m/s: declared range of the towing speed (bounds the cost of a step)
 MAX_HISTORY = 2_000_000      # columns of delay history accepted from a foreign FMU state
+# One fmi2DoStep takes at most this many internal Heun steps of TyreParameters.step = (2a/V)/n_patch
+# (a longer communication step is refused with fmi2Error, nothing changed): it bounds the wall time of
+# a call (a step at the limit: 0.7 s at rest, 6 s on a large partly sliding orbit) and, at the defaults
+# (V = 1.6 m/s, n_patch = 60: 1.125 ms), allows communication steps up to 112.5 s (docs/fmu.md).
+MAX_INTERNAL_STEPS = 100_000
+
+# FMI 2.0 co-simulation states (the standard's names; stepInProgress/stepCanceled never occur: doStep
+# is synchronous). What each allows is the standard's table (FMI 2.0 section 4.2.4).
+INSTANTIATED, INIT_MODE, STEP_COMPLETE, STEP_FAILED, TERMINATED = (
+    "instantiated", "initializationMode", "stepComplete", "stepFailed", "terminated")
+MODES = (INSTANTIATED, INIT_MODE, STEP_COMPLETE, STEP_FAILED, TERMINATED)
+BEFORE_INIT = (INSTANTIATED, INIT_MODE)        # no plant yet
+SET_MODES = (INSTANTIATED, INIT_MODE, STEP_COMPLETE)                # fmi2Set*
+GET_MODES = (INIT_MODE, STEP_COMPLETE, STEP_FAILED, TERMINATED)     # fmi2Get*
+WHAT_NOW = {  # what a caller can do in each state, for the refusal messages
+    INSTANTIATED: "initialise first (fmi2EnterInitializationMode, fmi2ExitInitializationMode)",
+    INIT_MODE: "leave initialisation mode first (fmi2ExitInitializationMode)",
+    STEP_COMPLETE: "the instance is already initialised (fmi2Reset starts again)",
+    STEP_FAILED: "the last fmi2DoStep failed: restore an FMU state (fmi2SetFMUstate) or call fmi2Reset",
+    TERMINATED: "after fmi2Terminate only getters, FMU-state functions, fmi2Reset and fmi2FreeInstance are "
+                "allowed",
+}
 
 
 # ---- the plant package, imported from a stable per-user folder (numba's cache is keyed on the path) ---
@@ -223,7 +249,7 @@ class TyreCaster(Fmi2Slave):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self._mode = "instantiated"   # -> "initialisation" -> "stepping" (-> "terminated")
+        self._mode = INSTANTIATED     # FMI 2.0 state (MODES); the shim reads it too
         # pythonfmu 0.7 inserts the resources folder into sys.path at every instantiation: keep one
         res = kwargs.get("resources")
         while res and sys.path.count(res) > 1:
@@ -277,7 +303,13 @@ class TyreCaster(Fmi2Slave):
 
     # ---- model description ----------------------------------------------------------------------
     def to_xml(self, model_options: dict | None = None) -> Element:
-        root = super().to_xml(model_options or {})
+        # pythonfmu's builder reads the start values through the getters, which FMI 2.0 does not allow an
+        # importer before initialisation: the build reads them as from initialisation mode
+        mode, self._mode = self._mode, INIT_MODE
+        try:
+            root = super().to_xml(model_options or {})
+        finally:
+            self._mode = mode
         units = Element("UnitDefinitions")
         for name, exps in UNITS.items():
             u = SubElement(units, "Unit", name=name)
@@ -311,24 +343,40 @@ class TyreCaster(Fmi2Slave):
                               damping=DAMPING_OPTIONS[damping], split_rear=bool(self.split_rear),
                               n_patch=int(self.n_patch))
 
+    def _allowed(self, fn: str, modes: tuple[str, ...]) -> bool:
+        """True if FMI 2.0 allows fn in the current state; else the refusal is logged (nothing changes)."""
+        if self._mode in modes:
+            return True
+        self._refuse(f"{fn} is not allowed in state {self._mode} (FMI 2.0 allows it in {', '.join(modes)}): "
+                     f"{WHAT_NOW[self._mode]}; nothing changed")
+        return False
+
     def setup_experiment(self, start_time, stop_time, tolerance):
-        self.log(PLANT_NOTE, Fmi2Status.ok, category="logAll")
+        if self._allowed("fmi2SetupExperiment", (INSTANTIATED,)):
+            self.log(PLANT_NOTE, Fmi2Status.ok, category="logAll")
 
     def enter_initialization_mode(self):
-        self._mode = "initialisation"
+        if self._allowed("fmi2EnterInitializationMode", (INSTANTIATED,)):
+            self._mode = INIT_MODE
 
     def exit_initialization_mode(self):
-        self._mode = "stepping"
+        if not self._allowed("fmi2ExitInitializationMode", (INIT_MODE,)):
+            return
         try:
             self._plant = TyreCasterPlant(self._params(), psi0=float(self.psi0), Omega0=float(self.Omega0))
             self._error = None
+            self._mode = STEP_COMPLETE
             self._publish()
         except Exception as e:  # noqa: BLE001 - must not escape into the FMI wrapper
-            self._plant = None
-            self._fail("initialisation failed", e)
+            self._plant = None  # refused: the instance stays in initialisation mode (correct and exit again)
+            self._mode = INIT_MODE
+            self.log(f"initialisation failed: {e} (the instance stays in initialisation mode: correct the "
+                     f"parameters and call fmi2ExitInitializationMode again)", Fmi2Status.error)
+            self.log(traceback.format_exc(), Fmi2Status.error, category="logAll")
 
     def terminate(self):
-        self._mode = "terminated"
+        if self._allowed("fmi2Terminate", (STEP_COMPLETE, STEP_FAILED)):
+            self._mode = TERMINATED
 
     def _publish(self) -> None:
         out = self._plant.outputs()
@@ -337,14 +385,33 @@ class TyreCaster(Fmi2Slave):
         self.full_sliding = bool(out["full_sliding"] > 0)
 
     def do_step(self, current_time: float, step_size: float) -> bool:
-        if self._plant is None or self._error is not None:
-            self.log(f"doStep refused: {self._error or 'not initialised'}", Fmi2Status.error)
+        """One communication step. False: refused (the state is unchanged, still stepComplete; the shim
+        returns fmi2Error) or failed (the state is stepFailed; fmi2Discard)."""
+        if not self._allowed("fmi2DoStep", (STEP_COMPLETE,)):
             return False
         try:
-            self._plant.step(float(step_size), float(self.M_ctrl))
+            h = float(step_size)
+            if not (math.isfinite(h) and h > 0.0):
+                self._refuse(f"fmi2DoStep refused: communicationStepSize={step_size!r} must be finite and > 0; "
+                             "nothing changed")
+                return False
+            h_max = self._plant.params.step
+            need = h / h_max * (1.0 - 1e-12)  # the plant takes max(1, ceil(need)) internal steps
+            if not need <= MAX_INTERNAL_STEPS:
+                self._refuse(f"fmi2DoStep refused: communicationStepSize={h!r} s would need "
+                             f"{need:.6g} internal steps of {h_max:.6g} s ((2a/V)/n_patch), more than the limit "
+                             f"of {MAX_INTERNAL_STEPS} internal steps per fmi2DoStep (at most "
+                             f"{MAX_INTERNAL_STEPS * h_max:.6g} s now); split it into shorter steps; nothing changed")
+                return False
+        except Exception as e:  # noqa: BLE001
+            self._refuse(f"fmi2DoStep refused: {e!r}; nothing changed")
+            return False
+        try:
+            self._plant.step(h, float(self.M_ctrl))
             self._publish()
             return True
         except Exception as e:  # noqa: BLE001
+            self._mode = STEP_FAILED
             self._fail(f"doStep at t={current_time:.9g} s failed", e)
             return False
 
@@ -352,7 +419,7 @@ class TyreCaster(Fmi2Slave):
     def _check_settable(self, var) -> None:
         if var.causality == Fmi2Causality.output:
             raise Refused(f"variable {var.name} is an output (calculated by the FMU): it cannot be set")
-        if var.variability == Fmi2Variability.fixed and self._mode not in ("instantiated", "initialisation"):
+        if var.variability == Fmi2Variability.fixed and self._mode not in BEFORE_INIT:
             raise Refused(f"parameter {var.name} is fixed: it can only be set before fmi2ExitInitializationMode "
                           f"(instantiate a new FMU to change it)")
 
@@ -389,6 +456,8 @@ class TyreCaster(Fmi2Slave):
         return _check_value(name, value, rule)
 
     def _set_values(self, kind, vrs, values) -> None:
+        if not self._allowed(f"fmi2Set{kind.__name__}", SET_MODES):
+            return
         try:
             plan, problems = [], []
             for vr, value in zip(vrs, values):
@@ -426,9 +495,12 @@ class TyreCaster(Fmi2Slave):
         self._set_values(Boolean, vrs, values)
 
     def set_string(self, vrs, values):
-        self._refuse("this FMU has no String variables")
+        if self._allowed("fmi2SetString", SET_MODES):
+            self._refuse("this FMU has no String variables")
 
     def _get_values(self, kind, convert, vrs, fill):
+        if not self._allowed(f"fmi2Get{kind.__name__}", GET_MODES):
+            return [fill] * len(vrs)
         try:
             out = []
             for vr in vrs:
@@ -453,7 +525,8 @@ class TyreCaster(Fmi2Slave):
         return self._get_values(Boolean, bool, vrs, False)
 
     def get_string(self, vrs):
-        self._refuse("this FMU has no String variables")
+        if self._allowed("fmi2GetString", GET_MODES):
+            self._refuse("this FMU has no String variables")
         return [""] * len(vrs)
 
     # ---- FMU state: the whole delay history, integrator and boundary memory ---------------------
@@ -464,7 +537,8 @@ class TyreCaster(Fmi2Slave):
         try:
             return {"format": STATE_FORMAT, "version": STATE_VERSION,
                     "plant": None if self._plant is None else self._plant.get_state().to_dict(),
-                    "M_ctrl": self.M_ctrl, "V": self._V, "error": self._error, "physics": self._physics()}
+                    "M_ctrl": self.M_ctrl, "V": self._V, "error": self._error, "physics": self._physics(),
+                    "mode": self._mode, "start": {"psi0": float(self.psi0), "Omega0": float(self.Omega0)}}
         except Exception as e:  # noqa: BLE001
             self._refuse(f"getFMUstate failed: {e!r}")
             return {"__invalid__": f"getFMUstate failed: {e!r}"}
@@ -482,21 +556,34 @@ class TyreCaster(Fmi2Slave):
         except Exception as e:  # noqa: BLE001
             self._refuse(f"setFMUstate refused: {e!r}")
             return
+        # the whole instance goes back to the state's: its FMI state too (a state taken before
+        # initialisation makes the instance instantiated again, without a plant: docs/fmu.md)
+        outputs = [name for name, _, _, _ in OUTPUTS] + ["full_sliding"]
         before = (self._plant, None if self._plant is None else self._plant.get_state(), self.M_ctrl, self._V,
-                  self._error)
+                  self._error, self._mode, self.psi0, self.Omega0, {n: getattr(self, n) for n in outputs})
         try:
+            mode = state_mode(state)
             if state["plant"] is not None:
                 plant = self._plant if self._plant is not None else TyreCasterPlant(self._params())
                 plant.set_state(PlantState.from_dict(state["plant"]))
                 self._plant = plant
+            else:
+                self._plant = None
+                for name in outputs:  # as at instantiation: nothing has been calculated yet
+                    setattr(self, name, False if name == "full_sliding" else 0.0)
             self.M_ctrl = float(state["M_ctrl"])
             self._V = float(state["V"])
             self._error = state["error"]
-            if self._plant is not None and state["plant"] is not None:
+            self._mode = mode
+            if "start" in state:
+                self.psi0, self.Omega0 = float(state["start"]["psi0"]), float(state["start"]["Omega0"])
+            if self._plant is not None:
                 self._publish()
         except Exception as e:  # noqa: BLE001 - put everything back: a refused state changes nothing
-            self._plant, saved, self.M_ctrl, self._V, self._error = before
+            self._plant, saved, self.M_ctrl, self._V, self._error, self._mode, self.psi0, self.Omega0, outs = before
             try:
+                for name, value in outs.items():
+                    setattr(self, name, value)
                 if saved is not None:
                     self._plant.set_state(saved)
                     self._publish()
@@ -528,6 +615,16 @@ class TyreCaster(Fmi2Slave):
 def _finite_list(x, length: int | None = None) -> bool:
     return (isinstance(x, list) and (length is None or len(x) == length)
             and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in x))
+
+
+def state_mode(state: dict) -> str:
+    """The FMI state a (checked) FMU state was taken in; states written before the mode was recorded:
+    inferred from the plant record (none: instantiated) and the error field (set: stepFailed)."""
+    if "mode" in state:
+        return state["mode"]
+    if state["plant"] is None:
+        return INSTANTIATED
+    return STEP_FAILED if state["error"] is not None else STEP_COMPLETE
 
 
 def state_problem(state) -> str | None:
@@ -566,6 +663,17 @@ def state_problem(state) -> str | None:
             return f"FMU state has damping_option={phys['damping_option']!r}, outside 0..{len(DAMPING_OPTIONS) - 1}"
         if not isinstance(phys["split_rear"], bool):
             return "FMU state has a malformed split_rear"
+        if "mode" in state:
+            if state["mode"] not in MODES:
+                return f"FMU state has mode={state['mode']!r}, not one of {', '.join(MODES)}"
+            if (state["plant"] is None) != (state["mode"] in BEFORE_INIT):
+                return (f"FMU state in mode {state['mode']} " + ("lacks the plant record" if state["plant"] is None
+                        else "has a plant record (none exists before initialisation)"))
+        if "start" in state:
+            s0 = state["start"]
+            if not (isinstance(s0, dict) and set(s0) == {"psi0", "Omega0"} and _finite_list([s0["psi0"], s0["Omega0"]])
+                    and abs(s0["psi0"]) < PSI0_LIMIT):
+                return f"FMU state has malformed start values (psi0, Omega0 finite, |psi0| < {PSI0_LIMIT})"
         p = state["plant"]
         if p is None:
             return None

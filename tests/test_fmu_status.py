@@ -106,17 +106,28 @@ def test_refused_speed_returns_error_and_keeps_the_last_valid_value(fmu, bad):
     a.free()
 
 
+def start_value(fmu, name):
+    v = next(v for v in fmu[0].modelVariables if v.name == name)
+    return {"Real": float, "Integer": int}[v.type](v.start)
+
+
+def enter_initialisation(a):
+    """Instantiated -> initialisation mode: FMI 2.0 allows no getter before (tests/test_fmu_state_machine.py)."""
+    a.s.setupExperiment(startTime=0.0)
+    a.s.enterInitializationMode()
+
+
 @pytest.mark.parametrize("name, bad", [("a", -1.0), ("k", 0.0), ("b", -0.5), ("mu", math.nan), ("F_z", math.inf),
                                        ("J_A", 0.0), ("sigma", -0.1), ("b_t", -1.0), ("psi0", 0.7),
                                        ("n_patch", 5), ("n_patch", 5000), ("damping_option", 9),
                                        ("damping_option", -1)])
 def test_out_of_range_parameter_is_refused_before_initialisation(fmu, name, bad):
     a = Inst(fmu, init=False, Omega0=5.0)
-    before = a.get(name)
     refused(a.set, name, bad)
-    assert a.get(name) == before
     assert any(f"parameter {name}=" in m for m in a.log)
-    a.init()  # the instance initialises with the kept value and steps
+    enter_initialisation(a)
+    assert a.get(name) == start_value(fmu, name)
+    a.s.exitInitializationMode()  # the instance initialises with the kept value and steps
     assert_still_works(a)
     a.free()
 
@@ -126,8 +137,9 @@ def test_a_refused_call_changes_nothing_even_when_other_values_were_valid(fmu):
     with pytest.raises(FMICallException) as e:
         a.s.setReal([a.vr["a"], a.vr["k"]], [0.06, -5.0])
     assert e.value.status == ERROR
+    enter_initialisation(a)
     assert a.get("a") == 0.054 and a.get("k") == 43766.0
-    a.init()
+    a.s.exitInitializationMode()
     assert_still_works(a)
     a.free()
 
@@ -173,7 +185,7 @@ def test_inconsistent_parameters_fail_initialisation_with_error(fmu):
     a.s.enterInitializationMode()
     refused(a.s.exitInitializationMode)
     assert any("mu_0" in m for m in a.log)
-    with pytest.raises(FMICallException):  # no plant: doStep is refused (Discard), not a crash
+    with pytest.raises(FMICallException):  # still in initialisation mode: doStep is refused (fmi2Error), not a crash
         a.s.doStep(0.0, 0.01)
     a.free()
     b = Inst(fmu, Omega0=5.0)  # the process lives on

@@ -250,7 +250,7 @@ def test_the_quick_variant_replaces_only_what_it_names_and_is_validated():
     d["study"]["quick"]["continuation"] = {"start": -0.52}
     with pytest.raises(RigError) as e:
         parse_rig(d, "r.toml")
-    assert e.value.problems == ["[study.quick] variant: rig file: continuation.start=-0.52 is not a point of the "
+    assert e.value.problems == ["r.toml: [study.quick] variant: rig file: continuation.start=-0.52 is not a point of the "
                                 "open-loop sweep (openloop.start + k*step within [down_to, up_to])"]
 
 

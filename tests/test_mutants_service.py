@@ -410,11 +410,14 @@ def test_a_run_refuses_contradictory_options_a_file_as_folder_and_a_journal_with
     out = tmp_path / "nometa"
     out.mkdir()
     (out / "journal.jsonl").write_text(json.dumps({"kind": "eval", "key": "k", "result": {}}) + "\n")
-    with pytest.raises(RigError) as e:
+    from cbc_master.journal import Journal, JournalError
+
+    with pytest.raises(JournalError) as e:  # (a format-1 line carries no fingerprint to check it by)
         run_trace(cfg, hopf_fmu, out, resume=True, progress=quiet)
-    assert e.value.problems == [f"--resume into {out}: the journal has no meta line, so what it holds cannot be "
-                                "checked; start anew with --overwrite"]
-    from cbc_master.journal import Journal
+    assert str(e.value) == (f"--resume into {out}: the journal has no intact meta line and 1 of its entries carry "
+                            "no fingerprint (format 1, written before checksums), so what it holds cannot be checked "
+                            "against this rig file and FMU: start anew with --overwrite, or resume with the master "
+                            "version that wrote it")
 
     Journal(out / "journal.jsonl", "resume").close()  # the refusal released the folder
 
@@ -430,7 +433,8 @@ def test_resume_names_a_different_plant_corrector_and_rig_of_an_older_journal(ho
     out.mkdir()
     old_fmu = {"guid": "{not-this-one}", "sha256": "0" * 64}
     meta = {"kind": "meta", "rig": "an older rig", "fmu": old_fmu, "corrector": "seed-surrogate"}  # no rig_settings
-    (out / "journal.jsonl").write_text(json.dumps(meta) + "\n")
+    work = {"kind": "eval", "key": "k", "result": {}}  # (a journal of nothing but its meta line is started anew)
+    (out / "journal.jsonl").write_text(json.dumps(meta) + "\n" + json.dumps(work) + "\n")
     with pytest.raises(RigError) as e:
         run_trace(cfg, hopf_fmu, out, resume=True, progress=lambda m: None)
     now = fmu_fingerprint(hopf_fmu)

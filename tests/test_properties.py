@@ -3,31 +3,39 @@ import copy
 import json
 import tomllib
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cbc_master.journal import Journal
 from cbc_master.rig import RigConfig, RigError
+from cbc_master.rig_file import RigFile
 
 from conftest import ROOT
 
 TYRE = tomllib.loads((ROOT / "fmu_src" / "tyre_caster.rig.toml").read_text())
 SECTIONS = ["step", "control", "measure", "openloop", "continuation", "signals", "parameter", "start"]
+#: every key each section has (the rig-file model's fields), whether the tyre's file sets it or not
+KNOWN = {s: set(TYRE[s]) | set(getattr(RigFile.model_fields[s].annotation, "model_fields", {})) for s in SECTIONS}
 junk = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.floats(allow_nan=True),
                  st.text(max_size=8), st.lists(st.floats(allow_nan=False, allow_infinity=False), max_size=3),
                  st.dictionaries(st.text(max_size=4), st.integers(), max_size=2))
 
 
 @settings(max_examples=300, deadline=None)
-@given(section=st.sampled_from(SECTIONS), data=st.data(), value=junk)
-def test_any_value_is_accepted_or_refused_by_name_never_a_traceback(section, data, value):
+@given(field=st.sampled_from([(s, k) for s in SECTIONS for k in sorted(TYRE[s])]), value=junk)
+# the draws that failed at random (issue 27): accepted in the full study, refused in its --quick variant, whose
+# refusal did not say which file it is about
+@example(field=("openloop", "start"), value=1)
+@example(field=("continuation", "start"), value=2)
+def test_any_value_is_accepted_or_refused_by_name_never_a_traceback(field, value):
+    section, key = field
     doc = copy.deepcopy(TYRE)
-    key = data.draw(st.sampled_from(sorted(doc[section])))
     doc[section][key] = value
     try:
         cfg = RigConfig.from_dict(doc, "rig.toml")
-    except RigError as e:
-        assert e.problems and all(p.startswith("rig.toml: ") for p in e.problems)
+    except RigError as e:  # named by file, and naming the field changed
+        assert e.problems and all(p.startswith("rig.toml: ") for p in e.problems), e.problems
+        assert any(key in p for p in e.problems), e.problems
         return
     # accepted: the value reads back as given (no silent coercion of types)
     got = getattr(cfg.file, section)
@@ -40,10 +48,14 @@ def test_any_value_is_accepted_or_refused_by_name_never_a_traceback(section, dat
 
 @settings(max_examples=100, deadline=None)
 @given(key=st.text(alphabet="abcdefghijklmnopqrstuvwxyz_", min_size=1, max_size=12), section=st.sampled_from(SECTIONS))
+@example(key="plot", section="continuation")  # draws that are real keys the file leaves out (were: "not refused
+@example(key="bisect", section="openloop")    # as unknown", a failure at random)
+@example(key="stpe", section="step")          # and a real unknown one, next to a known one
 def test_unknown_keys_are_always_refused(key, section):
     doc = copy.deepcopy(TYRE)
-    if section == "start" or key in doc[section]:
-        return  # [start] is a free table of start values, checked against the FMU
+    if section == "start" or key in KNOWN[section]:
+        return  # [start] is a free table of start values, checked against the FMU; a drawn name may be a real
+        # (optional) key the tyre's file leaves out ("plot", "window"): not unknown, so not this test's case
     doc[section][key] = 1.0
     try:
         RigConfig.from_dict(doc, "rig.toml")

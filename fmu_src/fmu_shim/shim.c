@@ -26,6 +26,13 @@
  *     {"__invalid__": reason} is reported as fmi2Error and freed. A Python exception escaping the
  *     slave gives fmi2Fatal (its traceback logged); later calls on that instance are refused and
  *     fmi2FreeInstance still releases it.
+ *  5. FMI 2.0's state machine is kept by the slave (its _mode attribute, the standard's state names):
+ *     it refuses a call out of order like a bad value. This library reads _mode where it must: a
+ *     do_step that returned False is a failed step (fmi2Discard) only if it took the slave from
+ *     stepComplete to stepFailed, otherwise a refusal (fmi2Error, nothing changed: out of order, also
+ *     a doStep in stepFailed, or a refused step size); the status functions it
+ *     answers itself (fmi2Get*Status) are refused outside stepComplete/stepFailed/terminated; after
+ *     fmi2SetFMUstate the terminated flag follows the restored state.
  *
  * The Python C API is resolved at run time with dlsym (no Python headers at build time; only
  * functions of the stable C API are used), from the process's global scope.
@@ -527,6 +534,16 @@ static fmi2Status after_call(Shim *s, PyObject *r, const char *fn) {
     return fmi2OK;
 }
 
+/* the slave's FMI 2.0 state (its _mode attribute) into buf; "" if it has none (GIL held) */
+static void slave_mode(Shim *s, char *buf, size_t n) {
+    buf[0] = 0;
+    PyObject *m = P.GetAttrString(s->slave, "_mode");
+    const char *u = m ? P.UnicodeAsUTF8(m) : NULL;
+    if (u != NULL) strlcpy0(buf, u, n);
+    xdecref(m);
+    P.ErrClear();
+}
+
 /* the status of a call: fmi2Error for a call that logged an error but otherwise succeeded */
 static fmi2Status finish(Shim *s, fmi2Status st) {
     if ((st == fmi2OK || st == fmi2Warning) && s->worst >= fmi2Error) st = fmi2Error;  /* the slave refused */
@@ -965,11 +982,14 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
         slog(s, fmi2Error, "fmi2SetFMUstate: not an FMU state of this FMU (never handed out, or already freed)");
         return fmi2Error;
     }
+    char mode[64] = "";
     GIL_TAKE
     PyObject *r = P.CallMethod(s->slave, "_set_fmu_state", "(O)", (PyObject *)FMUstate);
     fmi2Status st = after_call(s, r, "fmi2SetFMUstate");
     xdecref(r);
+    if (st == fmi2OK && s->worst < fmi2Error) slave_mode(s, mode, sizeof mode);
     GIL_DROP
+    if (mode[0] != 0) s->terminated = strcmp(mode, "stepFailed") == 0;  /* restored: the state's flag */
     return finish(s, st);
 }
 
@@ -1100,22 +1120,45 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
     return fmi2Error;
 }
 
+/* the status functions this library answers itself: FMI 2.0 allows them in stepComplete,
+   stepInProgress, stepFailed and terminated. 0: allowed; else the refusal is logged. */
+static int status_refused(Shim *s, const char *fn) {
+    char mode[64];
+    GIL_TAKE
+    slave_mode(s, mode, sizeof mode);
+    GIL_DROP
+    if (mode[0] == 0 || strcmp(mode, "stepComplete") == 0 || strcmp(mode, "stepFailed") == 0
+        || strcmp(mode, "terminated") == 0)
+        return 0;
+    slog(s, fmi2Error, "%s is not allowed in state %s (FMI 2.0 allows it in stepComplete, stepFailed, terminated)",
+         fn, mode);
+    return 1;
+}
+
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     BEGIN("fmi2DoStep")
     (void)noSetFMUStatePriorToCurrentPoint;
+    char before[64] = "", mode[64] = "";
     GIL_TAKE
+    slave_mode(s, before, sizeof before);  /* a step can fail only from stepComplete */
     PyObject *r = P.CallMethod(s->slave, "do_step", "(dd)", currentCommunicationPoint, communicationStepSize);
     int ok = r != NULL ? P.IsTrue(r) : 0;
     fmi2Status st = after_call(s, ok < 0 ? NULL : r, "fmi2DoStep");
     xdecref(r);
+    if (st == fmi2OK && !ok) slave_mode(s, mode, sizeof mode);
     GIL_DROP
     if (st != fmi2OK) return st;
     if (ok) {
         s->last_time = currentCommunicationPoint + communicationStepSize;
         return finish(s, fmi2OK);
     }
-    s->last_time = currentCommunicationPoint;  /* do_step returned False: Discard, terminated */
+    if (mode[0] != 0 && !(strcmp(before, "stepComplete") == 0 && strcmp(mode, "stepFailed") == 0)) {
+        /* refused (out of order, also in stepFailed; bad step size): */
+        if (s->worst < fmi2Error) slog(s, fmi2Error, "fmi2DoStep: refused by the slave");  /* nothing changed */
+        return fmi2Error;
+    }
+    s->last_time = currentCommunicationPoint;  /* the step failed: Discard, terminated */
     s->terminated = 1;
     return fmi2Discard;
 }
@@ -1129,12 +1172,14 @@ fmi2Status fmi2CancelStep(fmi2Component c) {
 fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind k, fmi2Status *value) {
     BEGIN("fmi2GetStatus")
     (void)k; (void)value;
+    if (status_refused(s, "fmi2GetStatus")) return fmi2Error;
     return fmi2Discard;  /* no asynchronous doStep: nothing pending */
 }
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind k, fmi2Real *value) {
     BEGIN("fmi2GetRealStatus")
     if (value == NULL) return fmi2Error;
+    if (status_refused(s, "fmi2GetRealStatus")) return fmi2Error;
     if (k != fmi2LastSuccessfulTime) {
         emit(s, fmi2Discard, NULL, "fmi2GetRealStatus: only fmi2LastSuccessfulTime is available");
         return fmi2Discard;
@@ -1146,12 +1191,14 @@ fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind k, fmi2Real *
 fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind k, fmi2Integer *value) {
     BEGIN("fmi2GetIntegerStatus")
     (void)k; (void)value;
+    if (status_refused(s, "fmi2GetIntegerStatus")) return fmi2Error;
     return fmi2Discard;
 }
 
 fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind k, fmi2Boolean *value) {
     BEGIN("fmi2GetBooleanStatus")
     if (value == NULL) return fmi2Error;
+    if (status_refused(s, "fmi2GetBooleanStatus")) return fmi2Error;
     if (k != fmi2Terminated) {
         emit(s, fmi2Discard, NULL, "fmi2GetBooleanStatus: only fmi2Terminated is available");
         return fmi2Discard;
@@ -1163,6 +1210,7 @@ fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind k, fmi2Boo
 fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind k, fmi2String *value) {
     BEGIN("fmi2GetStringStatus")
     (void)k; (void)value;
+    if (status_refused(s, "fmi2GetStringStatus")) return fmi2Error;
     return fmi2Discard;
 }
 
