@@ -26,7 +26,15 @@ from numba import njit
 
 # parameter layout
 P_A, P_L, P_J, P_K, P_B, P_SIG, P_FZ, P_MU0, P_MU, P_BT, P_V, P_CS, P_C0, P_DAMP, P_SPLIT, P_NTAU = range(16)
-NPAR = 16
+# derived constants (filled by prepare): c_s / k, and the edge coefficient magnitude K sig (a + sig) e^{-a/sig}
+P_KC, P_CEDGE = 16, 17
+# the graded search grid (model.md 9.5) and the exponentials of its nodes, also filled by prepare: the
+# grid is the same for every search, so its exponentials are computed once, not at every scan
+NGRID = 128                    # nodes u_k = U_LO GROW^k, k < NGRID (u reaches 2 km: beyond any patch)
+P_GRID = 18                    # u_k
+P_GRID_EF = P_GRID + NGRID     # exp((a - u_k) / sig): the front residual's exponential at d = u_k
+P_GRID_ER = P_GRID + 2 * NGRID  # exp(-(-a + u_k) / sig): the rear residual's at x_R = -a + u_k
+NPAR = P_GRID + 3 * NGRID
 # memory layout
 M_DL, M_ER, M_E2, M_SO, M_FULL, M_HAVE = range(6)
 NMEM = 6
@@ -55,6 +63,25 @@ _GL_W = np.array([5.0 / 9.0, 8.0 / 9.0, 5.0 / 9.0])
 def max_points(n_patch: int) -> int:
     """Rolling-curve nodes to allocate: three transits (the rear transit reaches ~1.6)."""
     return 3 * int(n_patch) + 6
+
+
+@njit(cache=True)
+def prepare(p):
+    """Fill the derived constants of p (once per parameter set: they do not depend on V).
+
+    Computed with the very operations the residuals used to repeat at every evaluation, so the values
+    are the same to the last bit."""
+    a = p[P_A]
+    sig = p[P_SIG]
+    p[P_KC] = p[P_CS] / p[P_K]
+    p[P_CEDGE] = p[P_KC] * sig * (a + sig) * math.exp(-a / sig)
+    u = U_LO
+    for k in range(NGRID):
+        p[P_GRID + k] = u
+        p[P_GRID_EF + k] = math.exp((a - u) / sig)
+        x = -a + 0.0 + u
+        p[P_GRID_ER + k] = math.exp(-x / sig)
+        u = u * GROW
 
 
 # ----------------------------------------------------------------------------------------------
@@ -133,7 +160,7 @@ def rolling_curve(y, H, n, t_start, p, W):
     return 0, 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline='always')
 def _herm(xa, qa, sa, xb, qb, sb, x):
     """Cubic Hermite value, slope and curvature at x on the interval between two nodes."""
     hx = xb - xa
@@ -161,9 +188,32 @@ def _locate(X, m, x):
     return lo
 
 
+@njit(cache=True, inline='always')
+def _locate_from(X, m, x, j):
+    """The index :func:`_locate` gives, found by walking from a hint j: a search's evaluations move little
+    from one to the next, so this is one or two comparisons instead of a bisection (X strictly decreasing)."""
+    if j > m - 2:
+        j = m - 2
+    if j < 0:
+        j = 0
+    while j < m - 2 and X[j + 1] >= x:
+        j += 1
+    while j > 0 and X[j] < x:
+        j -= 1
+    return j
+
+
 @njit(cache=True)
 def _rolling_at(W, m, x):
     j = _locate(W[0], m, x)
+    return _herm(W[0, j], W[1, j], W[2, j], W[0, j + 1], W[1, j + 1], W[2, j + 1], x)
+
+
+@njit(cache=True, inline='always')
+def _rolling_at_hint(W, m, x, cnt):
+    """:func:`_rolling_at` with the segment hint in cnt[1] (kept up to date)."""
+    j = _locate_from(W[0], m, x, cnt[1])
+    cnt[1] = j
     return _herm(W[0, j], W[1, j], W[2, j], W[0, j + 1], W[1, j + 1], W[2, j + 1], x)
 
 
@@ -204,27 +254,39 @@ def _rolling_integral_from(W, m, x):
 # ----------------------------------------------------------------------------------------------
 # sliding regions, model.md 9.2-9.4 (closed forms, q_r and q_r' only)
 # ----------------------------------------------------------------------------------------------
-@njit(cache=True)
-def _front_res(W, m, p, d, s):
+@njit(cache=True, inline='always')
+def _front_res(W, m, p, d, s, cnt):
     """No-kink residual at x_L = a - d of a front region of sign s, divided by d (kills x_L = a)."""
+    x = p[P_A] - d
+    return _front_res_e(W, m, p, d, s, cnt, x, math.exp(x / p[P_SIG]))
+
+
+@njit(cache=True, inline='always')
+def _front_res_e(W, m, p, d, s, cnt, x, ex):
+    """:func:`_front_res` at x = a - d given ex = exp(x / sig) (a grid node's is tabled)."""
     a = p[P_A]
     sig = p[P_SIG]
-    K = p[P_CS] / p[P_K]
-    x = a - d
-    q, qp, _ = _rolling_at(W, m, x)
-    A = -s * K * sig * (a + sig) * math.exp(-a / sig)
-    qs_p = (2.0 * A * math.exp(x / sig) - q + s * K * (x * x - a * a + 2 * sig * sig)) / sig + 2.0 * s * K * x
+    K = p[P_KC]
+    q, qp, _ = _rolling_at_hint(W, m, x, cnt)
+    A = -s * p[P_CEDGE]
+    qs_p = (2.0 * A * ex - q + s * K * (x * x - a * a + 2 * sig * sig)) / sig + 2.0 * s * K * x
     return (qs_p - qp) / d
 
 
-@njit(cache=True)
-def _rear_res(W, m, p, x, s, B):
+@njit(cache=True, inline='always')
+def _rear_res(W, m, p, x, s, B, cnt):
     """No-kink residual at x_R = x of the rear region touching the sticking part (sign s, coeff B)."""
+    return _rear_res_e(W, m, p, x, s, B, cnt, math.exp(-x / p[P_SIG]))
+
+
+@njit(cache=True, inline='always')
+def _rear_res_e(W, m, p, x, s, B, cnt, ex):
+    """:func:`_rear_res` given ex = exp(-x / sig) (a grid node's is tabled)."""
     a = p[P_A]
     sig = p[P_SIG]
-    K = p[P_CS] / p[P_K]
-    q, qp, _ = _rolling_at(W, m, x)
-    qs_p = (q - 2.0 * B * math.exp(-x / sig) - s * K * (x * x - a * a + 2 * sig * sig)) / sig + 2.0 * s * K * x
+    K = p[P_KC]
+    q, qp, _ = _rolling_at_hint(W, m, x, cnt)
+    qs_p = (q - 2.0 * B * ex - s * K * (x * x - a * a + 2 * sig * sig)) / sig + 2.0 * s * K * x
     return qs_p - qp
 
 
@@ -233,7 +295,7 @@ def _b_edge(p, s):
     """B (rear) or -A (front) fixed by the no-kink condition with the relaxation zone."""
     a = p[P_A]
     sig = p[P_SIG]
-    return -s * p[P_CS] / p[P_K] * sig * (a + sig) * math.exp(-a / sig)
+    return -s * p[P_CEDGE]
 
 
 @njit(cache=True)
@@ -241,7 +303,7 @@ def _split_coeffs(p, s_o, x2):
     """(alpha, beta): q_outer - q_inner = alpha e^{x/s} + beta e^{-x/s} + 2 s_o K P(x), zero with slope at x2."""
     a = p[P_A]
     sig = p[P_SIG]
-    K = p[P_CS] / p[P_K]
+    K = p[P_KC]
     P2 = 2.0 * s_o * K * (x2 * x2 - a * a + 2 * sig * sig)
     dP2 = 4.0 * s_o * K * x2
     alpha = -0.5 * (P2 + sig * dP2) * math.exp(-x2 / sig)
@@ -250,11 +312,20 @@ def _split_coeffs(p, s_o, x2):
 
 
 @njit(cache=True)
-def _residual(kind, W, m, p, u, s, B, base):
+def _residual(kind, W, m, p, u, s, B, base, cnt):
     """kind 0: front at d=u; kind 1: rear at x_R = -a + base + u."""
     if kind == 0:
-        return _front_res(W, m, p, u, s)
-    return _rear_res(W, m, p, -p[P_A] + base + u, s, B)
+        return _front_res(W, m, p, u, s, cnt)
+    return _rear_res(W, m, p, -p[P_A] + base + u, s, B, cnt)
+
+
+@njit(cache=True)
+def _residual_at_node(kind, W, m, p, k, s, B, cnt):
+    """:func:`_residual` at the grid node u_k with base 0, its exponential taken from the table."""
+    u = p[P_GRID + k]
+    if kind == 0:
+        return _front_res_e(W, m, p, u, s, cnt, p[P_A] - u, p[P_GRID_EF + k])
+    return _rear_res_e(W, m, p, -p[P_A] + 0.0 + u, s, B, cnt, p[P_GRID_ER + k])
 
 
 @njit(cache=True)
@@ -267,7 +338,7 @@ def _refine(kind, W, m, p, s, B, base, lo, flo, hi, fhi, cnt):
         x = (lo * fhi - hi * flo) / (fhi - flo)
         if not (lo < x < hi):
             x = 0.5 * (lo + hi)
-        fx = _residual(kind, W, m, p, x, s, B, base)
+        fx = _residual(kind, W, m, p, x, s, B, base, cnt)
         cnt[0] += 1
         if fx == 0.0:
             return x
@@ -293,7 +364,11 @@ def _first_root(kind, W, m, p, s, B, base, f0_sign, u_hi, u_prev, cnt):
     """
     if u_hi <= U_LO:
         return -1.0
-    flo = _residual(kind, W, m, p, U_LO, s, B, base)
+    on_grid = base == 0.0  # the scan's nodes are the tabled grid's
+    if on_grid:
+        flo = _residual_at_node(kind, W, m, p, 0, s, B, cnt)
+    else:
+        flo = _residual(kind, W, m, p, U_LO, s, B, base, cnt)
     cnt[0] += 1
     if flo == 0.0:
         return U_LO
@@ -305,15 +380,21 @@ def _first_root(kind, W, m, p, s, B, base, f0_sign, u_hi, u_prev, cnt):
             u2 = min(u_prev * widen, u_hi)
             if u2 <= u1:
                 continue
-            f1 = _residual(kind, W, m, p, u1, s, B, base)
-            f2 = _residual(kind, W, m, p, u2, s, B, base)
+            f1 = _residual(kind, W, m, p, u1, s, B, base, cnt)
+            f2 = _residual(kind, W, m, p, u2, s, B, base, cnt)
             cnt[0] += 2
             if (f1 > 0) == (flo > 0) and (f2 > 0) != (f1 > 0):
                 return _refine(kind, W, m, p, s, B, base, u1, f1, u2, f2, cnt)
     lo = U_LO
+    k = 0  # lo is the grid node u_k
     while lo < u_hi:
-        hi = min(lo * GROW, u_hi)
-        fhi = _residual(kind, W, m, p, hi, s, B, base)
+        k += 1
+        if on_grid and k < NGRID and p[P_GRID + k] <= u_hi:
+            hi = p[P_GRID + k]
+            fhi = _residual_at_node(kind, W, m, p, k, s, B, cnt)
+        else:
+            hi = min(lo * GROW, u_hi)
+            fhi = _residual(kind, W, m, p, hi, s, B, base, cnt)
         cnt[0] += 1
         if (fhi > 0) != (flo > 0) or fhi == 0.0:
             return _refine(kind, W, m, p, s, B, base, lo, flo, hi, fhi, cnt)
@@ -322,10 +403,10 @@ def _first_root(kind, W, m, p, s, B, base, f0_sign, u_hi, u_prev, cnt):
 
 
 @njit(cache=True)
-def _split_res(W, m, p, s_o, eR, e2):
+def _split_res(W, m, p, s_o, eR, e2, cnt):
     a = p[P_A]
     alpha, beta = _split_coeffs(p, s_o, -a + e2)
-    return _rear_res(W, m, p, -a + eR, -s_o, _b_edge(p, s_o) - beta)
+    return _rear_res(W, m, p, -a + eR, -s_o, _b_edge(p, s_o) - beta, cnt)
 
 
 @njit(cache=True)
@@ -345,10 +426,10 @@ def _split_point(W, m, p, s_o, kappa, e_max, mem, cnt):
         x, yv = zx, zy
         ok = True
         for _ in range(12):
-            g0 = _split_res(W, m, p, s_o, x, yv)
+            g0 = _split_res(W, m, p, s_o, x, yv, cnt)
             dlt = max(1e-10, 1e-6 * x)
-            gx = (_split_res(W, m, p, s_o, x + dlt, yv) - g0) / dlt
-            gy = (_split_res(W, m, p, s_o, x, yv - dlt) - g0) / (-dlt)
+            gx = (_split_res(W, m, p, s_o, x + dlt, yv, cnt) - g0) / dlt
+            gy = (_split_res(W, m, p, s_o, x, yv - dlt, cnt) - g0) / (-dlt)
             cnt[0] += 3
             nrm = gx * gx + gy * gy
             if not nrm > 0.0:
@@ -369,7 +450,7 @@ def _split_point(W, m, p, s_o, kappa, e_max, mem, cnt):
             # finish exactly on the curve: first root in e_R above the chosen e_2, below e_max
             alpha, beta = _split_coeffs(p, s_o, -a + yv)
             B_i = _b_edge(p, s_o) - beta
-            f0 = _rear_res(W, m, p, -a + yv, -s_o, B_i)
+            f0 = _rear_res(W, m, p, -a + yv, -s_o, B_i, cnt)
             u = _first_root(1, W, m, p, -s_o, B_i, yv, f0, e_max - yv, x - yv, cnt)
             if u > 0:
                 return yv + u, yv
@@ -413,13 +494,12 @@ def contact(y, H, n, t_start, p, W, mem, update_mem, out):
     k = p[P_K]
     sig = p[P_SIG]
     V = p[P_V]
-    K = p[P_CS] / k
+    K = p[P_KC]
     psi, om, ql = y[1], y[2], y[3]
     m, status = rolling_curve(y, H, n, t_start, p, W)
     if status != 0:
         return status
-    _cumulate(W, m)
-    cnt = np.zeros(1, np.int64)
+    cnt = np.zeros(2, np.int64)  # residual evaluations, the searches' segment hint
     nan = math.nan
     # --- rear edge: kink weight and edge load of the rolling solution -------------------------
     q_e, qp_e, qpp_e = _herm(W[0, m - 2], W[1, m - 2], W[2, m - 2], W[0, m - 1], W[1, m - 1], W[2, m - 1], -a)
@@ -440,6 +520,7 @@ def contact(y, H, n, t_start, p, W, mem, update_mem, out):
         full = dL < 0
     # --- rear edge: only admissible boundaries, x_R < x_L (model.md 9.3, 9.5 step 3) ------------
     e_max = 2 * a - max(dL, 0.0)
+    cnt[1] = m - 2  # the rear searches start at the rear edge
     eR = 0.0
     e2 = -1.0
     if not full and s_o != 0.0:
@@ -455,7 +536,7 @@ def contact(y, H, n, t_start, p, W, mem, update_mem, out):
     # --- assemble ----------------------------------------------------------------------------
     if full:
         s = -_sgn(V * math.sin(psi) + l * om)
-        Af = -s * K * sig * (a + sig) * math.exp(-a / sig)
+        Af = -s * p[P_CEDGE]
         Fk = -s * p[P_MU] * p[P_FZ]
         Mk = 0.0
         q_front = _q_sliding(Af, Af, s, K, p, a)
@@ -464,6 +545,7 @@ def contact(y, H, n, t_start, p, W, mem, update_mem, out):
         x_R = nan
         x_R2 = nan
     else:
+        _cumulate(W, m)  # the rolling curve's integrals: needed only here, not in full sliding
         x_L = a - dL
         x_R = -a + eR
         I0s, I1s = _rolling_integral_from(W, m, x_R)
@@ -567,23 +649,39 @@ def contact(y, H, n, t_start, p, W, mem, update_mem, out):
 
 
 @njit(cache=True)
+def _rates(y, p, m_ctrl, out, f):
+    """State rates at y from the contact forces already in out."""
+    f[0] = y[2]
+    f[1] = (-p[P_BT] * y[2] - p[P_L] * out[O_F] + out[O_M] + m_ctrl) / p[P_J]
+    f[2] = _q_l_rate(y[1], y[2], y[3], p)
+
+
+@njit(cache=True)
 def _rhs(y, H, n, t_start, p, W, mem, update_mem, m_ctrl, out, f):
     status = contact(y, H, n, t_start, p, W, mem, update_mem, out)
     if status != 0:
         return status
-    f[0] = y[2]
-    f[1] = (-p[P_BT] * y[2] - p[P_L] * out[O_F] + out[O_M] + m_ctrl) / p[P_J]
-    f[2] = _q_l_rate(y[1], y[2], y[3], p)
+    _rates(y, p, m_ctrl, out, f)
     return 0
 
 
 @njit(cache=True)
-def _heun(y, H, n, t_start, p, W, mem, h, m_ctrl, out, f0, f1, ys):
+def _heun(y, H, n, t_start, p, W, mem, h, m_ctrl, out, f0, f1, ys, ready, pend, out0, mem1):
     """One Heun step of size h from y (in place). The stage state joins the history virtually as its
-    newest point H[:, n]; nothing is stored. Returns (status, full sliding at y, full sliding at the stage)."""
-    st = _rhs(y, H, n, t_start, p, W, mem, True, m_ctrl, out, f0)
-    if st != 0:
-        return st, False, False
+    newest point H[:, n]; nothing is stored. Returns (status, full sliding at y, full sliding at the stage).
+
+    ready: out already holds the contact at y and pend the memory its evaluation leaves (the very call
+    stage 0 would make), so stage 0 takes them instead of evaluating again. Stage 0's contact and the
+    memory it leaves are kept in out0 and mem1 (a step redone in sub-steps starts with them)."""
+    if ready:
+        mem[:] = pend
+        _rates(y, p, m_ctrl, out, f0)
+    else:
+        st = _rhs(y, H, n, t_start, p, W, mem, True, m_ctrl, out, f0)
+        if st != 0:
+            return st, False, False
+    out0[:] = out
+    mem1[:] = mem
     full0 = out[O_FULL] > 0.5
     ys[0] = y[0] + h
     for i in range(3):
@@ -592,6 +690,7 @@ def _heun(y, H, n, t_start, p, W, mem, h, m_ctrl, out, f0, f1, ys):
     for i in range(3):
         H[i + 1, n] = ys[i + 1]
     H[4, n] = _q_l_rate(ys[1], ys[2], ys[3], p)
+
     st = _rhs(ys, H, n + 1, t_start, p, W, mem, False, m_ctrl, out, f1)
     if st != 0:
         return st, full0, False
@@ -609,8 +708,8 @@ def _slip(y, p):
 
 
 @njit(cache=True)
-def advance(y, H, n, t_start, p, W, mem, h, nsteps, m_ctrl, out):
-    """nsteps Heun steps of size h; appends each accepted state to H. Returns (n, status).
+def advance(y, H, n, t_start, p, W, mem, h, nsteps, m_ctrl, out, pend, ready):
+    """nsteps Heun steps of size h; appends each accepted state to H. Returns (n, status, ready).
 
     Heun (explicit trapezoid, order 2): with h equal to the tau spacing both stages fall on
     stored history samples, so no interpolation error enters at constant step. Full sliding has two
@@ -618,33 +717,51 @@ def advance(y, H, n, t_start, p, W, mem, h, nsteps, m_ctrl, out):
     sliding); a step that starts in full sliding and meets one of them is redone in EVENT_SUBSTEPS
     equal sub-steps (only the step's end joins the history), which locates the jump to h/EVENT_SUBSTEPS
     instead of h (model.md 11).
+
+    The contact at the final state is evaluated before returning (the next step's first stage, exactly:
+    same state, history and memory), into out, with the memory it leaves in pend; the returned ready
+    says so. A caller passes ready back unchanged only if nothing (state, history, parameters) changed
+    since: then the outputs at the step's end cost nothing and the next step's first stage is not
+    evaluated twice.
     """
     f0 = np.empty(3)
     f1 = np.empty(3)
     ys = np.empty(4)
     y0 = np.empty(4)
     mem0 = np.empty(mem.shape[0])
+    mem1 = np.empty(mem.shape[0])
+    out0 = np.empty(out.shape[0])
     for _ in range(nsteps):
         y0[:] = y
         mem0[:] = mem
-        st, full0, full1 = _heun(y, H, n, t_start, p, W, mem, h, m_ctrl, out, f0, f1, ys)
+        st, full0, full1 = _heun(y, H, n, t_start, p, W, mem, h, m_ctrl, out, f0, f1, ys, ready, pend, out0,
+                                 mem1)
         if st != 0:
-            return n, st
+            return n, st, False
+        ready = False
         event = full0 and (not full1 or _slip(y0, p) * _slip(ys, p) < 0.0)
         if event:
+            # the first sub-step's first stage is the step's own (same state, history, memory): reuse it
             y[:] = y0
             mem[:] = mem0
+            out[:] = out0
+            pend[:] = mem1
             hs = h / EVENT_SUBSTEPS
             for k in range(EVENT_SUBSTEPS):
-                st, _, _ = _heun(y, H, n, t_start, p, W, mem, hs, m_ctrl, out, f0, f1, ys)
+                st, _, _ = _heun(y, H, n, t_start, p, W, mem, hs, m_ctrl, out, f0, f1, ys, k == 0, pend, out0,
+                                 mem1)
                 if st != 0:
-                    return n, st
+                    return n, st, False
             y[0] = y0[0] + h  # keep the history on its uniform grid
         if not (math.isfinite(y[1]) and math.isfinite(y[2]) and math.isfinite(y[3])):
-            return n, 4
+            return n, 4, False
         H[0, n] = y[0]
         for i in range(3):
             H[i + 1, n] = y[i + 1]
         H[4, n] = _q_l_rate(y[1], y[2], y[3], p)
+
         n += 1
-    return n, 0
+    if nsteps > 0 or not ready:
+        pend[:] = mem
+        ready = contact(y, H, n, t_start, p, W, pend, True, out) == 0
+    return n, 0, ready

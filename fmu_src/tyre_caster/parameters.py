@@ -110,4 +110,5 @@ class TyreParameters:
         p[K.P_DAMP] = float(DAMPING_OPTIONS.index(self.damping))
         p[K.P_SPLIT] = 1.0 if self.split_rear else 0.0
         p[K.P_NTAU] = float(self.n_patch)
+        K.prepare(p)
         return p

@@ -77,7 +77,8 @@ class TyreCasterPlant:
         H[:4, 0] = y
         H[4, 0] = self._q_l_rate(psi0, Omega0, 0.0)
         self._s = PlantState(y, H, 1, float(t0), np.zeros(K.NMEM), self.params.V)
-        self._outputs_valid = False
+        self._pend = np.zeros(K.NMEM)
+        self._invalidate()
 
     # ---- state ----------------------------------------------------------------------------------
     @property
@@ -101,7 +102,7 @@ class TyreCasterPlant:
         self.params = self.params.with_(V=V)
         self._p[K.P_V] = self.params.V
         self._s.V = self.params.V
-        self._outputs_valid = False
+        self._invalidate()
 
     def get_state(self) -> PlantState:
         return self._s.copy()
@@ -115,7 +116,12 @@ class TyreCasterPlant:
         self._s = s
         if s.V != self.V:
             self.set_speed(s.V)
-        self._outputs_valid = False
+        self._invalidate()
+
+    def _invalidate(self) -> None:
+        """The state, history or parameters changed: nothing evaluated before holds."""
+        self._ready = False  # out and _pend hold the contact at the state (the next step's first stage)
+        self._outputs = None  # the outputs at the state, once read
 
     # ---- stepping -------------------------------------------------------------------------------
     def step(self, dt: float, M_ctrl: float = 0.0) -> None:
@@ -136,14 +142,14 @@ class TyreCasterPlant:
         while done < nsub:
             self._make_room()
             chunk = min(nsub - done, s.H.shape[1] - s.n)
-            n, status = K.advance(s.y, s.H, s.n, s.t_start, self._p, self._W, s.mem, h, chunk, float(M_ctrl),
-                                  self._out)
+            n, status, ready = K.advance(s.y, s.H, s.n, s.t_start, self._p, self._W, s.mem, h, chunk,
+                                         float(M_ctrl), self._out, self._pend, self._ready)
             s.n = n
+            self._invalidate()
             if status != 0:
-                self._outputs_valid = False
                 raise PlantError(f"plant stopped at t={s.y[0]:.6g} s: {K.STATUS_TEXT.get(status, status)}")
+            self._ready = bool(ready)
             done += chunk
-        self._outputs_valid = False
 
     def _make_room(self) -> None:
         """Drop history older than the delay window; grow the buffer if steps are tiny."""
@@ -165,16 +171,18 @@ class TyreCasterPlant:
             H = np.zeros((5, 2 * s.H.shape[1]))
             H[:, : s.n] = s.H[:, : s.n]
             s.H = H
+        self._ready = False  # the history moved: evaluate the next stage afresh
 
     def outputs(self) -> dict[str, float]:
         """Tyre force, moment, region boundaries (NaN when absent) and full-sliding flag now."""
-        if not self._outputs_valid:
-            s = self._s
-            status = K.contact(s.y, s.H, s.n, s.t_start, self._p, self._W, s.mem, False, self._out)
-            if status != 0:
-                raise PlantError(f"contact evaluation failed at t={s.y[0]:.6g} s: {K.STATUS_TEXT[status]}")
-            self._outputs_valid = True
-        return dict(zip(OUTPUT_NAMES, (float(v) for v in self._out)))
+        if self._outputs is None:
+            if not self._ready:  # else the step left the contact at its end in out
+                s = self._s
+                status = K.contact(s.y, s.H, s.n, s.t_start, self._p, self._W, s.mem, False, self._out)
+                if status != 0:
+                    raise PlantError(f"contact evaluation failed at t={s.y[0]:.6g} s: {K.STATUS_TEXT[status]}")
+            self._outputs = dict(zip(OUTPUT_NAMES, self._out.tolist()))
+        return dict(self._outputs)
 
     def _q_l_rate(self, psi: float, Omega: float, q_L: float) -> float:
         return float(K._q_l_rate(psi, Omega, q_L, self._p))
