@@ -68,15 +68,20 @@ class UsageError(ValueError):
     """An option the command cannot work with (exit 2, like argparse's own errors)."""
 
 
-def _check_out(out: str) -> None:
+def _check_out(out: str, may_only_read: bool = False) -> None:
     """--out must be a folder that exists or can be made, and be writable: refused before any work,
     not after the sweep (was: a traceback from mkdir). Tried, not inferred from permission bits
-    (root, read-only file systems, /proc): a probe folder is made and removed where it would go."""
+    (root, read-only file systems, /proc): a probe folder is made and removed where it would go.
+    `may_only_read` (``trace --resume`` into an existing folder): not probed, as a resume of a finished
+    run writes nothing and succeeds on a read-only folder; a write it does need is refused by name
+    (NotWritable, exit 3) before any file is changed."""
     import tempfile
 
     p = Path(out)
     if p.exists() and not p.is_dir():
         raise UsageError(f"--out {p}: is a file, expected a folder")
+    if may_only_read and p.is_dir():
+        return
     base = p
     while not base.exists():  # the nearest existing ancestor is where the folders would be made
         base = base.parent
@@ -223,7 +228,7 @@ def _run(args) -> int:
     """The command, its failures as named errors with their exit codes (docs/cli.md)."""
     try:
         if getattr(args, "out", None) is not None:
-            _check_out(args.out)
+            _check_out(args.out, may_only_read=args.cmd == "trace" and args.resume)
         return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study}[args.cmd](args)
     except (RigError, UnusableFMUError, ServiceSetupError, UsageError) as e:
         return _error(e, 2, getattr(e, "fix", None))

@@ -20,7 +20,7 @@ from pathlib import Path
 from fmpy import extract, platform, read_model_description, sharedLibraryExtension
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
-                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Error)
 from fmpy import calloc, free
 from fmpy.logging import addLoggerProxy
 
@@ -283,6 +283,10 @@ class PlantFMU:
                                          bool(cs.canHandleVariableCommunicationStepSize))
         self.unzip_dir = Path(self.unzip_dir) if self.unzip_dir else extract_cached(self.path)
         self._slave: FMU2Slave | None = None
+        #: the instance is in stepComplete or stepFailed, the FMI 2.0 states in which fmi2Terminate is
+        #: allowed (not in instantiated or initializationMode, after a refused initialisation, nor after a
+        #: call that returned fmi2Error or fmi2Fatal): close() terminates only then
+        self._stepping = False
         self.time = 0.0
 
     # ---- life cycle -----------------------------------------------------------------------------
@@ -291,6 +295,8 @@ class PlantFMU:
             with _fmu_code():
                 return fn(*args)
         except FMICallException as e:
+            if getattr(e, "status", fmi2Error) >= fmi2Error:  # FMI 2.0's error state: free or reset only
+                self._stepping = False
             raise FMUStepError(f"{what} failed at t={self.time:.6g} s: {e}", self.log) from None
 
     def instantiate(self, parameters: dict[str, float | int | bool] | None = None, start_time: float = 0.0) -> None:
@@ -334,8 +340,9 @@ class PlantFMU:
             self._call("setupExperiment", self._slave.setupExperiment, None, start_time)
             self._call("enterInitializationMode", self._slave.enterInitializationMode)
             self._call("exitInitializationMode", self._slave.exitInitializationMode)
-        except FMUStepError as e:
+        except FMUStepError as e:  # (still instantiated or in initializationMode: close() only frees it)
             raise FMURefused(e.call, self.log, fix=fix) from None
+        self._stepping = True
         self.time = start_time
         if any("[3]" in m or "[4]" in m for m in self.log):
             raise FMURefused("initialisation reported an error", self.log, fix=fix)
@@ -356,18 +363,22 @@ class PlantFMU:
                     again = self.deserialize_state(self.serialize_state(st), st[1])
                     self.free_state(again)
                 self.free_state(st)
+            self._stepping = False  # (terminated, or refused: close only frees it)
             self._call("terminate", self._slave.terminate)
-            self._slave.fmi2FreeInstance(self._slave.component)  # (terminated: close would terminate again)
-            self._slave = None
         finally:
             self.close()
 
     def close(self) -> None:
+        """Terminate the instance where FMI 2.0 allows it (stepComplete, stepFailed: after a successful
+        initialisation), then free it, always. Why not terminate always: after a refused initialisation
+        the instance is still in initializationMode, where fmi2Terminate is an error (the FMU logs one)."""
         if self._slave is not None:
-            try:
-                self._slave.terminate()
-            except FMICallException:
-                pass
+            if self._stepping:
+                self._stepping = False
+                try:
+                    self._slave.terminate()
+                except FMICallException:
+                    pass
             # free the instance but keep the shared library loaded: unloading a pythonfmu binary
             # while the interpreter still holds objects it created corrupts the heap at exit
             self._slave.fmi2FreeInstance(self._slave.component)
@@ -409,6 +420,7 @@ class PlantFMU:
 
     def do_step(self, dt: float) -> None:
         self._call("doStep", self._slave.doStep, self.time, dt)
+        self._stepping = True  # (a step taken: stepComplete)
         self.time += dt
 
     # ---- state ----------------------------------------------------------------------------------
@@ -420,6 +432,7 @@ class PlantFMU:
 
     def set_state(self, state) -> None:
         self._call("setFMUstate", self._slave.setFMUstate, state[0])
+        self._stepping = True  # (the states this master takes are of a running instance)
         self.time = state[1]
 
     def free_state(self, state) -> None:

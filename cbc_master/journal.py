@@ -14,9 +14,16 @@ journal has one) and ``sha256``, the hash of the line's canonical JSON without i
 does not match is reported and dropped, never trusted and never fatal. Lines of format 1 (written
 before checksums: neither ``v`` nor ``sha256``) are accepted as legacy, unverified, with a note: a
 changed digit in them cannot be detected, a changed key name still is.
+
+Why the file is opened for appending only at the first append: a run that needs to append nothing
+(a resume of a finished run) only reads, so it succeeds where the journal is read-only (a file made
+read-only, a folder on a read-only mount) and changes nothing. The folder's lock is taken as before;
+when the lock file cannot be created because the folder is not writable, a run may still read, and
+its first append stops with `JournalNotWritable` (an ``OSError``: reported as NotWritable).
 """
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import json
@@ -35,6 +42,16 @@ RESERVED = ("v", "run", "sha256")
 
 class JournalError(RuntimeError):
     """The output folder cannot be used as asked (in use, holds an earlier run, ...)."""
+
+
+class JournalNotWritable(OSError):
+    """The journal must be appended to (or emptied) and cannot be: the file or its folder is read-only
+    (``errno``, ``strerror`` and ``filename`` as the OSError that said so). Raised at the first write,
+    never when a run only reads."""
+
+
+#: the errors that say a file or folder cannot be written (as opposed to a full disk, ...)
+_READ_ONLY = (errno.EACCES, errno.EROFS, errno.EPERM)
 
 
 def canonical(obj: object) -> bytes:
@@ -135,30 +152,77 @@ class Journal:
         self.problems: list[str] = []  # damaged lines found on loading, by number
         self.notes: list[str] = []     # what the loading did that is not damage (legacy lines, a restart)
         self._append_lock = threading.Lock()
-        self._lock = open(self.path.parent / ".lock", "a+")
+        self._fh = None        # opened for appending at the first append (a run that only reads never opens it)
+        self._closed = False
+        self.appended = 0      # entries this process appended
+        self._lock, self._lock_error = self._take_lock()
         try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            exists = self.path.exists() and self.path.stat().st_size > 0
+            #: the file held something when opened (a journal of an earlier run, intact or not)
+            self.existed = exists
+            if mode == "new" and exists:
+                if not self._meta_only():
+                    raise JournalError(f"{self.path.parent} holds the journal of an earlier run ({self.path.name}): "
+                                       "pass --resume to continue it, or --overwrite to discard it")
+                self._writable()
+                self.path.write_bytes(b"")  # only the meta line of a run that finished nothing: nothing to keep
+                self._writer()              # (emptied by this process: removed by abandon, as one it made)
+                self.notes.append(f"{self.path.name} held only the meta line of a run that finished no work; "
+                                  "started anew")
+            elif mode == "resume" and exists:
+                self._load()
+            elif mode == "overwrite":  # discarding is a write: the file is emptied now, not at the first append
+                self._writable()
+                self.path.unlink(missing_ok=True)
+                self._writer()
+        except BaseException:  # refused, or a write it needs failed: the folder is free again
+            if self._fh is not None:
+                self._fh.close()
+            self._release()
+            raise
+        self._fresh = not self.entries and not self.problems  # nothing in it that this process did not write
+
+    def _take_lock(self) -> tuple[object, OSError | None]:
+        """(the folder's lock file, held; None) or, when the lock file cannot be created because the
+        folder is not writable, (None, why): then this process may read but never write."""
+        where = self.path.parent / ".lock"
+        try:
+            fh = open(where, "a+")
+        except OSError as e:
+            if e.errno not in _READ_ONLY:
+                raise
+            try:  # an existing lock file that is read-only (or on a read-only mount) is locked all the same
+                fh = open(where, "r")
+            except OSError:
+                return None, e
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            self._lock.close()
+            fh.close()
             raise JournalError(f"{self.path.parent} is in use by another run (its lock is held); "
                                "wait for it, or use another --out folder") from None
-        exists = self.path.exists() and self.path.stat().st_size > 0
-        #: the file held something when opened (a journal of an earlier run, intact or not)
-        self.existed = exists
-        if mode == "new" and exists:
-            if not self._meta_only():
-                self._release()
-                raise JournalError(f"{self.path.parent} holds the journal of an earlier run ({self.path.name}): "
-                                   "pass --resume to continue it, or --overwrite to discard it")
-            self.path.write_bytes(b"")  # only the meta line of a run that finished nothing: nothing to keep
-            self.notes.append(f"{self.path.name} held only the meta line of a run that finished no work; "
-                              "started anew")
-        elif mode == "resume" and exists:
-            self._load()
-        elif mode == "overwrite" and self.path.exists():
-            self.path.unlink()
-        self._fresh = not self.entries and not self.problems  # nothing in it that this process did not write
-        self._fh = open(self.path, "a", encoding="utf-8")
+        return fh, None
+
+    def _writable(self) -> None:
+        """Refuse to change the journal without the folder's lock (one run at a time)."""
+        if self._lock is None:
+            e = self._lock_error
+            raise JournalNotWritable(e.errno, f"{e.strerror} (the folder's lock cannot be taken, so {self.path.name} "
+                                     "cannot be appended to)", e.filename)
+
+    def _writer(self):
+        """The journal opened for appending: at the first append (a read-only journal is refused here)."""
+        if self._fh is None:
+            if self._closed:
+                raise ValueError(f"{self.path} is closed")
+            self._writable()
+            try:
+                self._fh = open(self.path, "a", encoding="utf-8")
+            except OSError as e:
+                if e.errno not in _READ_ONLY:
+                    raise
+                raise JournalNotWritable(e.errno, e.strerror, e.filename or str(self.path)) from None
+        return self._fh
 
     def _parse(self, data: bytes):
         """(line number, entry, run fingerprint, why not trusted, legacy?) of each non-blank line."""
@@ -185,7 +249,8 @@ class Journal:
     def _load(self) -> None:
         data = self.path.read_bytes()
         if data and not data.endswith(b"\n"):  # a line cut by a kill: drop it so appends stay parseable
-            cut = data.rfind(b"\n") + 1
+            cut = data.rfind(b"\n") + 1      # (its entry is recomputed and appended: a write in any case)
+            self._writable()
             with open(self.path, "r+b") as f:
                 f.truncate(cut)
             data = data[:cut]
@@ -218,9 +283,11 @@ class Journal:
         digest = checksum(json.loads(json.dumps(body, allow_nan=True)))
         line = json.dumps({**body, "sha256": digest}, allow_nan=True) + "\n"
         with self._append_lock:
-            self._fh.write(line)
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
+            fh = self._writer()
+            fh.write(line)
+            fh.flush()
+            os.fsync(fh.fileno())
+            self.appended += 1
             self._index(entry, self.stamp, 0)
 
     def _index(self, entry: dict, stamp: object, number: int) -> None:
@@ -260,7 +327,7 @@ class Journal:
         if self.holds_work:
             raise JournalError(f"{self.path} holds work: it is not emptied implicitly (--overwrite discards it)")
         with self._append_lock:
-            self._fh.truncate(0)
+            self._writer().truncate(0)
             self.entries, self.stamps, self.lines, self.evals = [], [], [], {}
             self._fresh = True
 
@@ -271,20 +338,26 @@ class Journal:
         return None
 
     def _release(self) -> None:
-        fcntl.flock(self._lock, fcntl.LOCK_UN)
-        self._lock.close()
+        if self._lock is not None and not self._lock.closed:
+            fcntl.flock(self._lock, fcntl.LOCK_UN)
+            self._lock.close()
 
     def abandon(self) -> None:
         """Close after a run was refused before any work: a journal this process made that holds only
         its meta line is removed, so it cannot block the corrected rerun. Any other is kept."""
-        if self._fh.closed:
+        if self._closed:
             return
-        mine = self._fresh and all(e["kind"] == "meta" for e in self.entries)
+        mine = self._fh is not None and self._fresh and all(e["kind"] == "meta" for e in self.entries)
         if mine:
             self.path.unlink(missing_ok=True)
         self.close()
 
     def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._fh is not None:
+                self._fh.close()
+        finally:
             self._release()

@@ -6,6 +6,7 @@ be called from Python with the same effect (tests do).
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import sys
 import threading
@@ -17,7 +18,7 @@ from typing import Callable
 
 from .continuation import branch_entry, kicked_orbit, open_loop_sweep, trace
 from .correctors import Corrector
-from .journal import Journal, JournalError
+from .journal import Journal, JournalError, JournalNotWritable, canonical
 from .plots import bifurcation_plot
 from .records import PointRecord, write_branch, write_run_branch
 from .fmu import PlantFMU
@@ -148,6 +149,32 @@ def _flat(d: object, prefix: str = "") -> dict[str, object]:
     for k, v in d.items():
         out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
     return out
+
+
+def _branch_is_current(out: Path, points: list[PointRecord], done: dict) -> bool:
+    """The finished branch files in `out` hold these points (all but their wall times, which a replay
+    measures anew) with the same settings: a run that appended nothing to its journal leaves them as
+    they are (so a resume of a finished run changes nothing, and succeeds on a read-only folder)."""
+    files = [out / "branch.json", out / "branch.csv", out / "bifurcation.png"]
+    if not all(f.is_file() for f in files) or any(out.glob("branch.failed.*")):
+        return False
+    try:
+        doc = json.loads(files[0].read_text(encoding="utf-8"))
+        old_meta, old_points = doc["meta"], doc["points"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+    def text(ps: list) -> bytes:  # (canonical JSON: NaN equals NaN)
+        return canonical([{k: v for k, v in p.items() if k != "wall_time"} for p in ps])
+
+    def same(old: object, new: object) -> bool:
+        return canonical(old) == canonical(json.loads(json.dumps(new, allow_nan=True)))
+
+    new_points = json.loads(json.dumps([asdict(p) for p in points], allow_nan=True))
+    return (isinstance(old_meta, dict) and old_meta.get("status") == "ok"
+            and all(same(old_meta.get(k), done[k]) for k in ("parameter", "corrector", "rig_settings"))
+            and isinstance(old_points, list) and all(isinstance(p, dict) for p in old_points)
+            and text(old_points) == text(new_points))
 
 
 def _check_resume(first: dict, expected: dict, out: Path, settings: dict) -> None:
@@ -321,6 +348,10 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
         done = meta("ok")
         if not service.rig.tunable:
             progress(f"fixed parameter: {service.cost.restarts} new FMU instances")
+        if not journal.appended and _branch_is_current(out, points, done):  # all replayed: nothing to write
+            progress(f"nothing new: {out / 'branch.csv'}, {out / 'branch.json'} and {out / 'bifurcation.png'} "
+                     "already hold this branch; left as they are")
+            return done
         write_run_branch(points, out, done)  # "ok": replaces any earlier branch files
         plot = cfg.continuation.plot
         bifurcation_plot(points, out / "bifurcation.png", cfg.parameter, plot.scale, plot.unit,
@@ -335,6 +366,9 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                 for proc in list((getattr(pool, "_processes", None) or {}).values()):
                     proc.terminate()
         error = "KeyboardInterrupt: interrupted (Ctrl-C)" if isinstance(e, KeyboardInterrupt) else f"{type(e).__name__}: {e}"
+        if isinstance(e, JournalNotWritable):  # stopped at its first append: nothing new to keep, nothing written
+            progress(f"trace stopped: {out / 'journal.jsonl'} cannot be appended to; no file was changed")
+            raise
         if not points:  # failed before the branch was put together: keep what was finished of both parts
             try:
                 points = (list(sweep.result()[0]) if sweep is not None and not isinstance(e, KeyboardInterrupt)

@@ -134,6 +134,35 @@ def test_start_values_the_tyre_refuses_are_named_once_without_its_internal_trace
     assert len([x for x in t.stderr.splitlines() if "mu_0=0.5" in x]) == 1, t.stderr
     assert "make the [kick] larger" not in t.stderr
     assert len(t.stderr.splitlines()) < 12, t.stderr
+    assert "fmi2Terminate" not in r.stderr + t.stderr, t.stderr  # closing the refused instance is no error
+
+
+def test_an_instance_whose_initialisation_was_refused_is_freed_without_terminate(tyre_fmu):
+    """FMI 2.0 allows fmi2Terminate only in stepComplete and stepFailed: after a refused
+    exitInitializationMode the instance is still in initializationMode, so close() frees it and adds
+    nothing to its log (was: fmi2Terminate, which the tyre FMU refuses with an error line). After a
+    successful initialisation close() terminates it, then frees it."""
+    from cbc_master.fmu import FMURefused, PlantFMU
+
+    def spied(plant: PlantFMU) -> list[str]:
+        calls, slave = [], plant._slave
+        terminate, free = slave.terminate, slave.fmi2FreeInstance
+        slave.terminate = lambda *a: (calls.append("terminate"), terminate(*a))[1]
+        slave.fmi2FreeInstance = lambda *a: (calls.append("free"), free(*a))[1]
+        return calls
+
+    plant = PlantFMU(tyre_fmu)
+    with pytest.raises(FMURefused, match="exitInitializationMode") as e:
+        plant.instantiate({"mu_0": 0.5})  # valid alone; refused at initialisation
+    assert any("mu_0=0.5" in line for line in e.value.log)
+    log, calls = list(plant.log), spied(plant)
+    plant.close()
+    assert calls == ["free"] and plant.log == log, plant.log[len(log):]
+    plant.instantiate()  # the model description's start values: initialised
+    calls = spied(plant)
+    plant.close()
+    assert calls == ["terminate", "free"]
+    assert not [line for line in plant.log if line.startswith(("[3]", "[4]"))], plant.log
 
 
 # ---- item 4: diagnoses from the evidence -----------------------------------------------------------------
@@ -249,34 +278,131 @@ def test_an_unwritable_fmu_cache_folder_is_named_before_any_work(hopf_fmu, tmp_p
     assert not (out / "journal.jsonl").exists()  # nothing that blocks the corrected rerun
 
 
-def test_a_read_only_journal_is_a_named_error_and_changes_nothing(hopf_fmu, tmp_path, monkeypatch, capsys):
-    """A finished run resumed where its journal cannot be written (read-only file or mount): named, with
-    what to change, exit 3, and the journal and branch files as they were. (Simulated: the tests may run
-    as root, for whom a file's mode bits do not forbid writing.)"""
+def _files(folder: Path) -> dict[str, tuple]:
+    """Every file in a folder (hidden ones too) with its bytes, inode and modification time: what a
+    write, a rename or a rewrite with the same bytes would change."""
+    return {p.name: (p.read_bytes(), p.stat().st_ino, p.stat().st_mtime_ns) for p in folder.iterdir() if p.is_file()}
+
+
+def _read_only(monkeypatch, folder: Path, how: str) -> None:
+    """Make `folder` read-only as far as this process can tell. (Simulated: the tests may run as root,
+    for whom a file's mode bits do not forbid writing.)
+
+    "file": journal.jsonl is a read-only file (opening it to write: EACCES), the rest writable;
+    "mount": the folder is on a read-only mount (creating, writing, renaming or removing anything in it:
+    EROFS), and its lock file ``.lock`` is not there (a copy of a finished run, hidden files left out)."""
     import builtins
+    import io
 
-    from cbc_master import journal as journal_module
+    if how == "file":
+        from cbc_master import journal as journal_module
 
+        real = builtins.open
+
+        def read_only(file, mode="r", *a, **k):
+            if Path(str(file)).name == "journal.jsonl" and any(c in mode for c in "aw+x"):
+                raise PermissionError(errno.EACCES, "Permission denied", str(file))
+            return real(file, mode, *a, **k)
+
+        monkeypatch.setattr(journal_module, "open", read_only, raising=False)
+        return
+    assert how == "mount"
+    (folder / ".lock").unlink()
+    top = folder.resolve()
+
+    def inside(path) -> bool:
+        if not isinstance(path, (str, bytes, os.PathLike)):
+            return False  # a file descriptor
+        return Path(os.fsdecode(path)).resolve().is_relative_to(top)
+
+    def refuse(path):
+        raise OSError(errno.EROFS, "Read-only file system", os.fsdecode(path))
+
+    real_open = builtins.open
+
+    def ro_open(file, mode="r", *a, **k):
+        if any(c in mode for c in "aw+x") and inside(file):
+            refuse(file)
+        return real_open(file, mode, *a, **k)
+
+    monkeypatch.setattr(builtins, "open", ro_open)
+    monkeypatch.setattr(io, "open", ro_open)  # (pathlib's)
+    real_os_open = os.open
+    writing = os.O_WRONLY | os.O_RDWR | os.O_CREAT | os.O_APPEND | os.O_TRUNC
+
+    def ro_os_open(path, flags, *a, **k):
+        if flags & writing and inside(path):
+            refuse(path)
+        return real_os_open(path, flags, *a, **k)
+
+    monkeypatch.setattr(os, "open", ro_os_open)
+    for name in ("mkdir", "rmdir", "unlink", "remove"):
+        def guarded(path, *a, _real=getattr(os, name), **k):
+            if inside(path):
+                refuse(path)
+            return _real(path, *a, **k)
+
+        monkeypatch.setattr(os, name, guarded)
+    for name in ("replace", "rename"):
+        def moved(src, dst, *a, _real=getattr(os, name), **k):
+            if inside(src) or inside(dst):
+                refuse(dst)
+            return _real(src, dst, *a, **k)
+
+        monkeypatch.setattr(os, name, moved)
+
+
+@pytest.mark.parametrize("how", ["file", "mount"])
+def test_a_resume_with_nothing_to_append_succeeds_on_a_read_only_journal_and_changes_nothing(hopf_fmu, tmp_path,
+                                                                                            monkeypatch, capsys, how):
+    """A finished run resumed where its journal cannot be written (a read-only file, or the whole folder
+    on a read-only mount without its lock file): nothing needs appending, so the run reads the journal,
+    reports the branch and changes no file (was: NotWritable, exit 3, or exit 2 for the folder)."""
     rig = small_rig(tmp_path, hopf_fmu)
     out = tmp_path / "out"
     assert cli("trace", "--rig", rig, "--out", out).returncode == 0
-    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    real = builtins.open
+    branch = json.loads((out / "branch.json").read_text())
+    _read_only(monkeypatch, out, how)
+    before = _files(out)
+    capsys.readouterr()
+    code = cli_module.main(["trace", "--rig", str(rig), "--out", str(out), "--resume"])
+    captured = capsys.readouterr()
+    monkeypatch.undo()
+    assert code == 0, captured.err
+    assert "error" not in captured.err and f"results in {out}" in captured.out
+    assert _files(out) == before  # not a byte, not a rename, not a new file (no lock file made either)
+    assert json.loads((out / "branch.json").read_text()) == branch
 
-    def read_only(file, mode="r", *a, **k):
-        if Path(str(file)).name == "journal.jsonl" and any(c in mode for c in "aw+x"):
-            raise PermissionError(errno.EACCES, "Permission denied", str(file))
-        return real(file, mode, *a, **k)
 
-    monkeypatch.setattr(journal_module, "open", read_only, raising=False)
+@pytest.mark.parametrize("how", ["file", "mount"])
+def test_a_read_only_journal_that_must_be_appended_to_is_a_named_error_and_changes_nothing(hopf_fmu, tmp_path,
+                                                                                           monkeypatch, capsys, how):
+    """A run resumed after a kill (its last evaluations not in the journal) where the journal cannot be
+    written: stopped at the first append with NotWritable naming the journal (or the lock it cannot
+    take), what to change, exit 3, and the journal and branch files as they were (no failed branch
+    written beside them)."""
+    rig = small_rig(tmp_path, hopf_fmu)
+    out = tmp_path / "out"
+    assert cli("trace", "--rig", rig, "--out", out).returncode == 0
+    journal = out / "journal.jsonl"
+    lines = journal.read_text().splitlines(keepends=True)
+    assert json.loads(lines[-1])["kind"] == "eval"
+    journal.write_text("".join(lines[:-3]))  # as a kill leaves it: the last evaluations are computed again
+    _read_only(monkeypatch, out, how)
+    before = _files(out)
     capsys.readouterr()
     code = cli_module.main(["trace", "--rig", str(rig), "--out", str(out), "--resume"])
     err = capsys.readouterr().err
+    monkeypatch.undo()
     assert code == 3, err
-    assert "error: NotWritable" in err and "journal.jsonl" in err and "writable" in fix_line(err)
+    first = next(line for line in err.splitlines() if line.startswith("error: "))
+    assert first.startswith("error: NotWritable: cannot write ") and "journal.jsonl" in first, err
+    if how == "mount":
+        assert "Read-only file system" in first and "lock" in first
+    assert "writable" in fix_line(err)
     no_traceback(err)
-    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
-    assert stray_files(out) == []
+    assert _files(out) == before
+    assert stray_files(out) == [] and not list(out.glob("branch.failed.*"))
 
 
 def _children(pid: int) -> list[tuple[int, str]]:

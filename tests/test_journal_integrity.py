@@ -4,6 +4,8 @@ itself (reported by number, recomputed), a damaged meta line is rebuilt from the
 when the intact entries' fingerprints match, a refused run leaves nothing that blocks its corrected
 rerun, branch files are never overwritten silently nor shrunk by a failed run, and costs are summed
 in an order-independent way (serial = pool to the bit)."""
+import builtins
+import errno
 import json
 import shutil
 import subprocess
@@ -14,7 +16,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cbc_master.journal import FORMAT, Journal, JournalError, checksum
+from cbc_master import journal as journal_module
+from cbc_master.journal import FORMAT, Journal, JournalError, JournalNotWritable, checksum
 from cbc_master.rig import RigConfig, RigError
 from cbc_master.run import run_trace
 
@@ -295,6 +298,45 @@ def test_a_line_joined_from_another_runs_journal_is_reported_and_not_used(ref, t
     assert any(m.startswith(f"journal: journal.jsonl line {len(lines) + 1}: made by another run") and
                "0123456789abcdef" in m and mine in m and m.endswith("skipped, recomputed") for m in said), said
     assert branch_numbers(tmp_path / "w") == branch_numbers(out) and totals(tmp_path / "w") == totals(out)
+
+
+def test_a_journal_in_a_read_only_folder_is_read_and_refuses_only_its_first_write(tmp_path, monkeypatch):
+    """A folder whose files cannot be opened to write (a read-only mount; simulated, as the tests may run
+    as root): the journal is read as usual and only a write is refused, by name (JournalNotWritable, an
+    OSError with the cause and the file). The lock stays one run's: a read-only lock file is locked all
+    the same; where none can be created, a reader proceeds and its first append is refused."""
+    path = tmp_path / "j.jsonl"
+    j = Journal(path)
+    j.append({"kind": "eval", "key": "a", "result": {}})
+    j.close()
+    data = path.read_bytes()
+    real = builtins.open
+
+    def read_only(file, mode="r", *a, **k):
+        if Path(str(file)).parent == tmp_path and any(c in mode for c in "aw+x"):
+            raise OSError(errno.EROFS, "Read-only file system", str(file))
+        return real(file, mode, *a, **k)
+
+    monkeypatch.setattr(journal_module, "open", read_only, raising=False)
+    first = Journal(path, "resume")
+    assert set(first.evals) == {"a"} and first.problems == []
+    with pytest.raises(JournalError, match="is in use by another run"):
+        Journal(path, "resume")
+    with pytest.raises(JournalNotWritable) as e:
+        first.append({"kind": "eval", "key": "b", "result": {}})
+    assert isinstance(e.value, OSError) and e.value.errno == errno.EROFS and e.value.filename == str(path)
+    assert set(first.evals) == {"a"}  # what could not be written is not taken as written
+    first.close()
+    (tmp_path / ".lock").unlink()     # and now none can be created
+    reader = Journal(path, "resume")
+    assert set(reader.evals) == {"a"}
+    with pytest.raises(JournalNotWritable, match="lock") as e:
+        reader.append({"kind": "eval", "key": "b", "result": {}})
+    assert e.value.filename == str(tmp_path / ".lock")
+    reader.close()
+    with pytest.raises(JournalNotWritable):
+        Journal(path, "overwrite")  # discarding is a write: refused before anything is removed
+    assert path.read_bytes() == data and sorted(p.name for p in tmp_path.iterdir()) == ["j.jsonl"]
 
 
 # ---- refused runs, branch files -------------------------------------------------------------------
