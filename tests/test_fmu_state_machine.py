@@ -9,24 +9,20 @@ taken before initialisation makes an initialised instance instantiated again. fm
 shim (pythonfmu alone cannot return it): the tests skip when the FMU was built without one.
 """
 import ctypes
-import itertools
 import math
 import subprocess
 import sys
 import textwrap
-import zipfile
 
 import pytest
-from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
-from fmpy.fmi2 import FMU2Slave, fmi2LastSuccessfulTime, fmi2Terminated
+from fmpy.fmi2 import fmi2LastSuccessfulTime, fmi2Terminated
 
-from cbc_master.fmu import _LOGS, _callbacks  # one process-wide fmpy logger proxy (see cbc_master/fmu.py)
+from tyre_fmu_instance import TyreInstance, low_level
 
 OK, DISCARD, ERROR = 0, 2, 3
 MAX_INTERNAL_STEPS = 100_000  # the limit docs/fmu.md states (shimmy_tyrecaster_slave.MAX_INTERNAL_STEPS)
 DT = 0.005
-_IDS = itertools.count()
 
 INSTANTIATED, INIT_MODE, STEP_COMPLETE, STEP_FAILED, TERMINATED = (
     "instantiated", "initializationMode", "stepComplete", "stepFailed", "terminated")
@@ -35,11 +31,7 @@ STATES = (INSTANTIATED, INIT_MODE, STEP_COMPLETE, STEP_FAILED, TERMINATED)
 
 @pytest.fixture(scope="module")
 def fmu(tyre_fmu):
-    with zipfile.ZipFile(tyre_fmu) as z:
-        if "resources/shimmy_python.txt" not in z.namelist():  # written only with the FMU's own binary
-            pytest.skip("FMU built without its C binary (no cc): pythonfmu's alone cannot return fmi2Error")
-    md = read_model_description(str(tyre_fmu))
-    return md, extract(str(tyre_fmu)), {v.name: v.valueReference for v in md.modelVariables}
+    return low_level(tyre_fmu)
 
 
 def status(fn, *args):
@@ -51,31 +43,10 @@ def status(fn, *args):
     return OK
 
 
-class Inst:
-    """One FMU2Slave instance, its log (messages routed by instance name) and its own clock."""
+class Inst(TyreInstance):
+    """With its own clock and the outputs a step records."""
 
-    def __init__(self, fmu, init=True, **start):
-        md, unzip, self.vr = fmu
-        self.name = f"fsm-{next(_IDS)}"
-        self.log = _LOGS.setdefault(self.name, [])
-        self.s = FMU2Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=md.coSimulation.modelIdentifier,
-                           instanceName=self.name)
-        self.s.instantiate(callbacks=_callbacks(), loggingOn=True)
-        self.start = start
-        self.t = 0.0
-        self.set_start()
-        if init:
-            self.init()
-
-    def set_start(self):
-        for k, v in self.start.items():
-            self.s.setReal([self.vr[k]], [float(v)])
-
-    def init(self):
-        self.s.setupExperiment(startTime=0.0)
-        self.s.enterInitializationMode()
-        self.s.exitInitializationMode()
-        self.t = 0.0
+    prefix = "fsm"
 
     def real(self, *names):
         return self.s.getReal([self.vr[n] for n in names])
@@ -101,8 +72,6 @@ class Inst:
     def terminated_flag(self):
         return self.s.getBooleanStatus(fmi2Terminated)
 
-    def free(self):
-        self.s.fmi2FreeInstance(self.s.component)
 
 
 def same(a, b):

@@ -5,63 +5,28 @@ instance as it was: the last valid value is kept and later doSteps work. fmi2Err
 C shim (pythonfmu alone cannot return it), so these tests skip when the FMU was built without one.
 """
 import ctypes
-import itertools
 import json
 import math
 import os
 import subprocess
 import sys
 import textwrap
-import zipfile
 
 import pytest
-from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
-from fmpy.fmi2 import FMU2Slave
 
-from cbc_master.fmu import _LOGS, _callbacks  # one process-wide fmpy logger proxy (see cbc_master/fmu.py)
+from tyre_fmu_instance import TyreInstance, low_level
 
 ERROR = 3
-_IDS = itertools.count()
 
 
 @pytest.fixture(scope="module")
 def fmu(tyre_fmu):
-    with zipfile.ZipFile(tyre_fmu) as z:
-        if "resources/shimmy_python.txt" not in z.namelist():  # written only with the FMU's own binary
-            pytest.skip("FMU built without its C binary (no cc): pythonfmu's alone cannot return fmi2Error")
-    md = read_model_description(str(tyre_fmu))
-    return md, extract(str(tyre_fmu)), {v.name: v.valueReference for v in md.modelVariables}
+    return low_level(tyre_fmu)
 
 
-class Inst:
-    """One FMU2Slave instance with its log (messages routed by instance name)."""
-
-    def __init__(self, fmu, init=True, **start):
-        md, unzip, self.vr = fmu
-        self.name = f"status-{next(_IDS)}"
-        self.log = _LOGS.setdefault(self.name, [])
-        self.s = FMU2Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=md.coSimulation.modelIdentifier,
-                           instanceName=self.name)
-        self.s.instantiate(callbacks=_callbacks(), loggingOn=True)
-        self.t = 0.0
-        for k, v in start.items():
-            self.set(k, v)
-        if init:
-            self.init()
-
-    def init(self):
-        self.s.setupExperiment(startTime=0.0)
-        self.s.enterInitializationMode()
-        self.s.exitInitializationMode()
-
-    def set(self, name, value):
-        if isinstance(value, bool):
-            self.s.setBoolean([self.vr[name]], [value])
-        elif isinstance(value, int) and name in ("n_patch", "damping_option"):
-            self.s.setInteger([self.vr[name]], [value])
-        else:
-            self.s.setReal([self.vr[name]], [float(value)])
+class Inst(TyreInstance):
+    prefix = "status"
 
     def get(self, name):
         if name in ("n_patch", "damping_option"):
@@ -76,8 +41,6 @@ class Inst:
             self.t += dt
         return self.get("psi"), self.get("Omega")
 
-    def free(self):
-        self.s.fmi2FreeInstance(self.s.component)
 
 
 def refused(fn, *args):
