@@ -10,10 +10,10 @@ from pathlib import Path
 
 from .fmu import PlantFMU, UnusableFMUError, check_usable, extract_cached
 from .rig import RigConfig, RigError, check_rig, trial_run
-from .rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR
+from .rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR, FMUProblems
 from .fmu import FMUStepError
 from .journal import JournalError
-from .run import TraceFailed
+from .run import STOPPED, WORKER_DIED, TraceFailed, stop_signal
 from .service import ServiceSetupError
 
 
@@ -39,15 +39,15 @@ def default_rig() -> str:
 def _fmu_path(args, cfg: RigConfig) -> str:
     path = args.fmu or cfg.fmu
     if not path:
-        raise RigError(["no FMU given: pass --fmu or set [fmu] path in the rig file"])
+        raise FMUProblems(["no FMU given: pass --fmu or set [fmu] path in the rig file"])
     p = Path(path)
     if not p.is_file():
-        raise RigError([f"FMU {p}: " + ("is a folder, expected an .fmu file" if p.is_dir() else "not found")])
+        raise FMUProblems([f"FMU {p}: " + ("is a folder, expected an .fmu file" if p.is_dir() else "not found")])
     if not zipfile.is_zipfile(p):
-        raise RigError([f"FMU {p}: not a zip archive (an FMU is one)"])
+        raise FMUProblems([f"FMU {p}: not a zip archive (an FMU is one)"])
     with zipfile.ZipFile(p) as z:
         if "modelDescription.xml" not in z.namelist():
-            raise RigError([f"FMU {p}: has no modelDescription.xml"])
+            raise FMUProblems([f"FMU {p}: has no modelDescription.xml"])
     check_usable(p)  # FMI 2.0 co-simulation with a binary for here, or UnusableFMUError before any work
     extract_cached(p)  # an unwritable FMU cache folder is named here, before a journal is made
     return path
@@ -89,8 +89,12 @@ def _check_out(out: str, may_only_read: bool = False) -> None:
         raise UsageError(f"--out {p}: cannot be made, {base} is not a folder")
     try:
         os.rmdir(tempfile.mkdtemp(prefix=".cbc-master-probe-", dir=base))
-    except OSError as e:
-        raise UsageError(f"--out {p}: cannot write in {base} ({e.strerror})") from None
+    except OSError as e:  # a file that cannot be written: NotWritable (NoSpace), exit 3, as during a run
+        raise OutNotWritable(e.errno, f"--out {p}: cannot write in {base} ({e.strerror})", str(base)) from None
+
+
+class OutNotWritable(OSError):
+    """The --out folder (or where it would be made) cannot be written: found before any work."""
 
 
 def _check(args) -> int:
@@ -214,14 +218,18 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from .fmu import defer_interrupts
 
-    previous = defer_interrupts()  # Ctrl-C inside a Python FMU's code is raised when its call returns
+    from .fmu import RECEIVED
+
+    RECEIVED.clear()
+    previous = defer_interrupts()  # Ctrl-C (and SIGTERM) inside a Python FMU's code is raised when its call returns
     try:
         return _run(args)
     finally:
         if previous is not None:
             import signal
 
-            signal.signal(signal.SIGINT, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
 
 def _run(args) -> int:
@@ -237,16 +245,45 @@ def _run(args) -> int:
     except JournalError as e:
         print(f"error: {e}", file=sys.stderr)
         return 4
-    except BrokenProcessPool:
-        return _error("WorkerDied: a worker process ended abruptly while the run waited for it (killed by a "
-                      "signal, or by the out-of-memory killer)", 3,
-                      "continue the run with --resume (finished evaluations are in the journal); with fewer "
-                      "--workers if memory ran out")
+    except BrokenProcessPool as e:
+        if stop_signal(e) is not None:  # the workers ended by the signal that stops the run (its process group)
+            return _stopped(e)
+        return _error(WORKER_DIED, 3, "continue the run with --resume (finished evaluations are in the journal); "
+                      "with fewer --workers if memory ran out")
+    except OutNotWritable as e:
+        import errno
+
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return _error(f"NoSpace: {e.strerror}", 3, "free space on that file system, or give another --out")
+        return _error(f"NotWritable: {e.strerror}", 3, "make that folder writable, or give another --out")
     except OSError as e:
         return _error(*_os_error(e, getattr(args, "out", None)))
-    except KeyboardInterrupt:
-        return _error("Interrupted: stopped by Ctrl-C (SIGINT)", 130,
-                      "continue the run with --resume (finished evaluations are in the journal)")
+    except KeyboardInterrupt as e:  # Ctrl-C, and SIGTERM (Terminated)
+        return _stopped(e)
+
+
+#: the exit status of a run stopped by a signal (docs/cli.md): 128 + the signal's number, as a shell reports it
+STOP_EXIT = {"SIGINT": 130, "SIGTERM": 143}
+
+
+def _stopped(e: BaseException) -> int:
+    """A run stopped by SIGINT or SIGTERM: named, with its exit code and what to do next. The pool's
+    workers are shut down here (not left to the interpreter's exit)."""
+    from .service import close_pools
+
+    stop = stop_signal(e) or "SIGINT"
+    try:
+        close_pools()
+    except Exception:
+        pass
+    unfinished = getattr(e, "unfinished", None)
+    if unfinished:  # the branch was finished and written: only what follows it is missing
+        return _error(f"{STOPPED[stop]} after the branch was finished ({getattr(e, 'finished', 'branch.json')}, "
+                      f"status ok); {unfinished} was not made", STOP_EXIT[stop],
+                      f"run the same command with --resume: it makes {unfinished} from the journal "
+                      "(nothing is recomputed)")
+    return _error(STOPPED[stop], STOP_EXIT[stop], "continue the run with --resume (finished evaluations are in "
+                  "the journal)")
 
 
 def _error(message: object, code: int, fix: str | None = None) -> int:

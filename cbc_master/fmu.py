@@ -38,32 +38,75 @@ _IDS = itertools.count()
 # Ctrl-C and FMUs that run Python in this interpreter (pythonfmu): a KeyboardInterrupt raised inside the
 # FMU's own code is caught there and becomes an FMI error status, a failed evaluation that would be
 # journaled as a result. With :func:`defer_interrupts` installed (the command line does), SIGINT during
-# an FMU call is held until the call returns and raised then, in the master's code.
+# an FMU call is held until the call returns and raised then, in the master's code. SIGTERM (what
+# `timeout`, batch schedulers and `docker stop` send) is handled the same way, as `Terminated`.
 _IN_FMU = 0
-_PENDING_INTERRUPT = False
+_PENDING_INTERRUPT: type | None = None  # the exception a stop signal held during an FMU call raises
+_HOLD = 0                               # > 0: the run is writing what it finished (see hold_signals)
+#: the stop signals this process received, by name ("SIGINT", "SIGTERM"), in order
+RECEIVED: list[str] = []
+
+
+class Terminated(KeyboardInterrupt):
+    """The run was stopped by SIGTERM: handled as Ctrl-C is (what was finished is written, the journal
+    keeps the rest), reported under its own name and exit code (143)."""
+
+
+def stop_exception(name: str | None) -> type:
+    """The exception a stop signal (by name) raises: Terminated for SIGTERM, KeyboardInterrupt for SIGINT."""
+    return Terminated if name == "SIGTERM" else KeyboardInterrupt
 
 
 def _on_sigint(signum, frame) -> None:
+    """SIGINT or SIGTERM: raised as KeyboardInterrupt or Terminated; held to the end of an FMU call or
+    of :func:`hold_signals` (a second signal raises at once)."""
     global _PENDING_INTERRUPT
-    if _IN_FMU and not _PENDING_INTERRUPT:
-        _PENDING_INTERRUPT = True  # raised once the FMU call returns (a second Ctrl-C raises at once)
+    import signal
+
+    name = signal.Signals(signum).name
+    RECEIVED.append(name)
+    if (_IN_FMU or _HOLD) and _PENDING_INTERRUPT is None:
+        _PENDING_INTERRUPT = stop_exception(name)  # raised once the call returns
         return
-    raise KeyboardInterrupt
+    raise stop_exception(name)
 
 
 def defer_interrupts():
-    """Install the SIGINT handler above (in the main thread; a no-op elsewhere); returns the handler it
-    replaced (for signal.signal, to restore it), or None."""
+    """Install the handler above for SIGINT and SIGTERM (in the main thread; a no-op elsewhere); returns
+    {signal: the handler it replaced} (for signal.signal, to restore them), or None."""
     import signal
     import threading
 
     if threading.current_thread() is threading.main_thread():
-        return signal.signal(signal.SIGINT, _on_sigint)
+        return {sig: signal.signal(sig, _on_sigint) for sig in (signal.SIGINT, signal.SIGTERM)}
     return None
 
 
+class hold_signals:
+    """Context in which a stop signal is only recorded (one; a second raises at once): what the run
+    has finished is written whole. At its end the held signal is raised, unless ``raise_held=False``
+    (the caller reports it: it is in :data:`RECEIVED`)."""
+
+    def __init__(self, raise_held: bool = True):
+        self.raise_held = raise_held
+
+    def __enter__(self):
+        global _HOLD
+        _HOLD += 1
+        return self
+
+    def __exit__(self, *exc):
+        global _HOLD, _PENDING_INTERRUPT
+        _HOLD -= 1
+        if _PENDING_INTERRUPT is not None and not _HOLD and not _IN_FMU:
+            held, _PENDING_INTERRUPT = _PENDING_INTERRUPT, None
+            if self.raise_held and exc[0] is None:
+                raise held
+        return False
+
+
 class _fmu_code:
-    """Context of an FMU call: SIGINT is deferred to its end (see _on_sigint)."""
+    """Context of an FMU call: SIGINT and SIGTERM are deferred to its end (see _on_sigint)."""
 
     def __enter__(self):
         global _IN_FMU
@@ -72,9 +115,9 @@ class _fmu_code:
     def __exit__(self, *exc):
         global _IN_FMU, _PENDING_INTERRUPT
         _IN_FMU -= 1
-        if _PENDING_INTERRUPT and not _IN_FMU:
-            _PENDING_INTERRUPT = False
-            raise KeyboardInterrupt
+        if _PENDING_INTERRUPT is not None and not _IN_FMU and not _HOLD:
+            held, _PENDING_INTERRUPT = _PENDING_INTERRUPT, None
+            raise held
         return False
 
 

@@ -12,8 +12,12 @@ a digit changed inside a result); trusted, it would crash the resume or give ano
 line carries the format version ``v``, the fingerprint of the run that wrote it (``run``, when the
 journal has one) and ``sha256``, the hash of the line's canonical JSON without it; a line whose hash
 does not match is reported and dropped, never trusted and never fatal. Lines of format 1 (written
-before checksums: neither ``v`` nor ``sha256``) are accepted as legacy, unverified, with a note: a
-changed digit in them cannot be detected, a changed key name still is.
+before checksums: neither ``v`` nor ``sha256``) are accepted as legacy, unverified, with a note, only
+in a journal that was begun in format 1 (its meta line is of format 1) and only before its first
+checksummed line (a format-1 journal continued by this master has its old lines first): a changed
+digit in them cannot be detected, a changed key name still is. Anywhere else a line without a
+checksum is damage (a checksum stripped is no licence to skip the check): reported, dropped,
+recomputed.
 
 Why the file is opened for appending only at the first append: a run that needs to append nothing
 (a resume of a finished run) only reads, so it succeeds where the journal is read-only (a file made
@@ -157,8 +161,9 @@ class Journal:
         self.appended = 0      # entries this process appended
         self._lock, self._lock_error = self._take_lock()
         try:
-            exists = self.path.exists() and self.path.stat().st_size > 0
-            #: the file held something when opened (a journal of an earlier run, intact or not)
+            exists = self.path.exists() and self.path.stat().st_size > 0 and bool(self.path.read_bytes().strip())
+            #: the file held something when opened (a journal of an earlier run, intact or not); an empty
+            #: file (or one of blank lines) holds nothing: it is not one
             self.existed = exists
             if mode == "new" and exists:
                 if not self._meta_only():
@@ -225,26 +230,32 @@ class Journal:
         return self._fh
 
     def _parse(self, data: bytes):
-        """(line number, entry, run fingerprint, why not trusted, legacy?) of each non-blank line."""
+        """(line number, entry, run fingerprint, why not trusted, legacy?, its form) of each non-blank
+        line; the form: 1 (an object without ``v`` and ``sha256``) or 2 (with either), and whether it
+        reads as a meta line ("meta1", "meta2"), or None (not JSON, not an object)."""
         for number, line in enumerate(data.decode("utf-8", errors="replace").splitlines(), start=1):
             if not line.strip():
                 continue
             try:
                 entry = json.loads(line, object_pairs_hook=_once)
             except json.JSONDecodeError as e:
-                yield number, None, None, f"not JSON ({e.msg})", False
+                yield number, None, None, f"not JSON ({e.msg})", False, None
                 continue
             except _Twice as e:
-                yield number, None, None, f"the key {e.args[0]!r} twice in one object (a damaged key)", False
+                yield number, None, None, f"the key {e.args[0]!r} twice in one object (a damaged key)", False, None
                 continue
-            yield (number, *_verify(entry))
+            form = None
+            if isinstance(entry, dict):
+                form = ("meta" if entry.get("kind") == "meta" else "") + ("2" if "v" in entry or "sha256" in entry
+                                                                          else "1")
+            yield (number, *_verify(entry), form)
 
     def _meta_only(self) -> bool:
         """The file holds nothing but intact meta lines (and a line cut by a kill): no work to lose."""
         data = self.path.read_bytes()
         data = data[: data.rfind(b"\n") + 1]
         parsed = list(self._parse(data))
-        return all(e is not None and e["kind"] == "meta" for _, e, _, _, _ in parsed)
+        return all(e is not None and e["kind"] == "meta" for _, e, _, _, _, _ in parsed)
 
     def _load(self) -> None:
         data = self.path.read_bytes()
@@ -255,7 +266,18 @@ class Journal:
                 f.truncate(cut)
             data = data[:cut]
         legacy = []
-        for number, entry, stamp, why, old in self._parse(data):
+        parsed = list(self._parse(data))
+        # format 1 is legacy only in a journal begun in it (its meta line of format 1, or none at all) and
+        # only before its first checksummed line; elsewhere a line without a checksum had it stripped
+        forms = [f for *_, f in parsed if f is not None]
+        meta = next((f for f in forms if f.startswith("meta")), None)
+        first_v2 = next((n for n, *_, f in parsed if f is not None and f.endswith("2")), None)
+        for number, entry, stamp, why, old, _ in parsed:
+            if old and not why and (meta == "meta2" or (first_v2 is not None and number > first_v2)):
+                where = (f"its meta line is of format {FORMAT}" if meta == "meta2" else
+                         f"line {first_v2} before it is of format {FORMAT}")
+                why = (f"no checksum (no 'v' and 'sha256') in a journal with checksums ({where}): "
+                       "the line was changed after it was written")
             if why:
                 self.problems.append(f"{self.path.name} line {number}: {why}; skipped, recomputed")
                 continue

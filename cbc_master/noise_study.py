@@ -24,6 +24,7 @@ import numpy as np
 from .journal import Journal
 from .records import PointRecord, read_branch, write_atomic
 from .rig import RigConfig, RigError
+from .rig_file import FMUProblems, UsageProblems
 from .rig_file import parse_rig
 from .run import TraceFailed, run_trace, stderr_progress
 from .service import EvaluationService
@@ -163,20 +164,20 @@ def noise_study(rig_path: str | Path, out: str | Path = "results", reference: st
     if ns is None:
         raise RigError([f"{rig_path}: no [noise_study] section (noise-study needs one)"])
     if resume and overwrite:
-        raise RigError(["--resume and --overwrite exclude each other"])
+        raise UsageProblems(["--resume and --overwrite exclude each other"])
     levels = list(levels or (ns.quick_levels if quick else ns.levels))
     bad = [x for x in levels if not (math.isfinite(x) and 0 < x <= 100)]
     if bad:
-        raise RigError([f"--levels {bad}: each level must be a number in (0, 100]"])
+        raise UsageProblems([f"--levels {bad}: each level must be a number in (0, 100]"])
     out = Path(out)
     ref_path = Path(reference) if reference else out / "run" / "branch.json"
     if not ref_path.is_file():
-        raise RigError([f"reference branch {ref_path}: not found (run `cbc-master reproduce` first, or pass "
+        raise UsageProblems([f"reference branch {ref_path}: not found (run `cbc-master reproduce` first, or pass "
                         "--reference BRANCH.json)"])
     _, ref_points = read_branch(ref_path)
     fmu = ensure_fmu(cfg, progress) if cfg.study is not None else Path(cfg.fmu or "")
     if not fmu.is_file():
-        raise RigError([f"FMU {fmu}: not found (set [fmu] path in the rig file)"])
+        raise FMUProblems([f"FMU {fmu}: not found (set [fmu] path in the rig file)"])
     c = cfg.continuation
     d_rms = None
     plant = _plant_rms_at(ref_points, c.start)

@@ -41,11 +41,26 @@ DEFAULT_CORRECTOR = "bracket"
 
 
 class RigError(ValueError):
-    """The rig file does not fit the FMU (or is malformed); lists every problem found."""
+    """The rig file does not fit the FMU (or is malformed); lists every problem found under `heading`."""
+
+    heading = "rig file problems"
 
     def __init__(self, problems: list[str]):
-        super().__init__("rig file problems:\n  - " + "\n  - ".join(problems))
+        super().__init__(f"{self.heading}:\n  - " + "\n  - ".join(problems))
         self.problems = problems
+
+
+class UsageProblems(RigError):
+    """Options of the command that do not go together or do not fit the output folder (exit 2, as a
+    rig file problem, under its own heading)."""
+
+    heading = "usage problems"
+
+
+class FMUProblems(RigError):
+    """The FMU path does not lead to a usable FMU (missing, a folder, not a zip, no model description)."""
+
+    heading = "FMU problems"
 
 
 # ---- paths and placeholders ---------------------------------------------------------------------------

@@ -21,8 +21,9 @@ from .correctors import Corrector
 from .journal import Journal, JournalError, JournalNotWritable, canonical
 from .plots import bifurcation_plot
 from .records import PointRecord, write_branch, write_run_branch
-from .fmu import PlantFMU
+from .fmu import RECEIVED, PlantFMU, Terminated, hold_signals, stop_exception
 from .rig import RigConfig, RigError, trial_run
+from .rig_file import UsageProblems
 from .service import Cost, EvaluationService, start_workers
 
 
@@ -60,6 +61,40 @@ def _trailing_fix(message: str) -> str | None:
             if end is not None:
                 return inner[:end]
     return None
+
+
+#: how a run that was stopped is named (branch.json's error, the command line's ``error:`` line)
+STOPPED = {"SIGINT": "Interrupted: stopped by Ctrl-C (SIGINT)",
+           "SIGTERM": "Terminated: stopped by SIGTERM (what timeout, a batch scheduler or docker stop sends)"}
+WORKER_DIED = ("WorkerDied: a worker process ended abruptly while the run waited for it (killed by a signal, or "
+               "by the out-of-memory killer)")
+
+
+def stop_signal(e: BaseException) -> str | None:
+    """The stop signal that ended a run ("SIGINT", "SIGTERM"), or None: from the exception, or, for a
+    pool whose workers died, from a signal this process received (a signal sent to the process group,
+    as `timeout` and Ctrl-C do, ends the workers too, and their pool may report first)."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    if isinstance(e, Terminated):
+        return "SIGTERM"
+    if isinstance(e, KeyboardInterrupt):
+        return "SIGINT"
+    if isinstance(e, BrokenProcessPool) and RECEIVED:
+        return RECEIVED[0]
+    return None
+
+
+def named_error(e: BaseException) -> str:
+    """A run's failure under its name: Interrupted, Terminated, WorkerDied, or the exception's class."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    stop = stop_signal(e)
+    if stop is not None:
+        return STOPPED[stop]
+    if isinstance(e, BrokenProcessPool):
+        return WORKER_DIED
+    return f"{type(e).__name__}: {e}"
 
 
 def stderr_progress(msg: str) -> None:
@@ -134,6 +169,21 @@ class _SweepBeside:
             self._thread.shutdown(wait=True)
 
 
+def _plot_atomic(points: list[PointRecord], path: Path, *args, **kw) -> Path:
+    """The bifurcation plot, written via a temporary file and a rename: a run stopped while it draws
+    leaves no half-written plot (which a resume would take for a finished one)."""
+    import os
+
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        bifurcation_plot(points, tmp, *args, **kw)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
 def fmu_fingerprint(fmu: str | Path) -> dict:
     """What identifies a plant FMU: its GUID and the hash of the file."""
     from fmpy import read_model_description
@@ -192,7 +242,7 @@ def _check_resume(first: dict, expected: dict, out: Path, settings: dict) -> Non
         else:
             diff.append(f"{names[k]}: journal {first.get(k)!r}, now {v!r}")
     if diff:
-        raise RigError([f"--resume into {out}: the journal was made with other settings; "
+        raise UsageProblems([f"--resume into {out}: the journal was made with other settings; "
                         "resume with the same ones, or start anew with --overwrite", *diff])
 
 
@@ -206,9 +256,9 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
     discarded only with ``overwrite``; anything else is refused before work starts."""
     out = Path(out)
     if resume and overwrite:
-        raise RigError(["--resume and --overwrite exclude each other"])
+        raise UsageProblems(["--resume and --overwrite exclude each other"])
     if out.exists() and not out.is_dir():
-        raise RigError([f"--out {out}: is a file, expected a folder"])
+        raise UsageProblems([f"--out {out}: is a file, expected a folder"])
     out.mkdir(parents=True, exist_ok=True)
     if corrector is None:
         from .correctors import make_corrector
@@ -238,7 +288,7 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                                    "--overwrite, or resume with the master version that wrote it")
             if others:
                 names = {"rig": "rig settings (fingerprint)", "fmu": "plant FMU (file hash)", "corrector": "corrector"}
-                raise RigError([f"--resume into {out}: the journal's meta line is damaged and its intact entries "
+                raise UsageProblems([f"--resume into {out}: the journal's meta line is damaged and its intact entries "
                                 "were made with other settings; resume with the ones they were made with, or start "
                                 "anew with --overwrite",
                                 *(f"{names.get(k, k)}: entries {o.get(k) if isinstance(o, dict) else o!r}, now {v!r}"
@@ -253,6 +303,10 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
             if overwrite:
                 for name in stray:
                     (out / name).unlink()
+            elif stray and not journal.existed and journal.path.exists():  # there, with nothing in it
+                raise JournalError(f"{out} holds the branch files of an earlier run ({', '.join(stray)}) and an empty "
+                                   f"journal ({journal.path.name}: no meta line, nothing to resume): pass --overwrite "
+                                   "to start anew (it replaces them), or use another --out folder")
             elif stray and not journal.existed:
                 raise JournalError(f"{out} holds the branch files of an earlier run ({', '.join(stray)}) but no "
                                    "journal: pass --overwrite to replace them, or use another --out folder")
@@ -296,6 +350,7 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
 
     sweep = None
     new_points: list[PointRecord] = []
+    branch_written = False  # the finished branch is in branch.csv/json (status ok): nothing may demote it
     try:
         # the FMU brought up once as the sweep's kick will be (check does the same): a refusal (GUID,
         # binary, start values, initialisation) stops here with the FMU's own words, once
@@ -352,36 +407,48 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
             progress(f"nothing new: {out / 'branch.csv'}, {out / 'branch.json'} and {out / 'bifurcation.png'} "
                      "already hold this branch; left as they are")
             return done
-        write_run_branch(points, out, done)  # "ok": replaces any earlier branch files
+        with hold_signals():  # "ok": replaces any earlier branch files (whole: a stop signal waits for it)
+            write_run_branch(points, out, done)
+            branch_written = True
         plot = cfg.continuation.plot
-        bifurcation_plot(points, out / "bifurcation.png", cfg.parameter, plot.scale, plot.unit,
-                         marks={"fold (open loop)": lost[0][0] if lost else math.nan})
+        _plot_atomic(points, out / "bifurcation.png", cfg.parameter, plot.scale, plot.unit,
+                     marks={"fold (open loop)": lost[0][0] if lost else math.nan})
         progress(f"wrote {out / 'branch.csv'}, {out / 'branch.json'}, {out / 'bifurcation.png'}")
         return done
-    except BaseException as e:  # Ctrl-C too: what was finished is written, the run is marked failed
-        if isinstance(e, KeyboardInterrupt):  # the pool's workers are ended now, not after their running chains
-            from .service import _POOLS
+    except BaseException as e:  # Ctrl-C and SIGTERM too: what was finished is written, the run is marked failed
+        with hold_signals(raise_held=False):  # (a signal now is reported with the failure, not instead of it)
+            stop = stop_signal(e)
+            if stop is not None:  # the pool's workers are ended now, not after their running chains
+                from .service import _POOLS
 
-            for pool in list(_POOLS.values()):
-                for proc in list((getattr(pool, "_processes", None) or {}).values()):
-                    proc.terminate()
-        error = "KeyboardInterrupt: interrupted (Ctrl-C)" if isinstance(e, KeyboardInterrupt) else f"{type(e).__name__}: {e}"
-        if isinstance(e, JournalNotWritable):  # stopped at its first append: nothing new to keep, nothing written
-            progress(f"trace stopped: {out / 'journal.jsonl'} cannot be appended to; no file was changed")
-            raise
-        if not points:  # failed before the branch was put together: keep what was finished of both parts
+                for pool in list(_POOLS.values()):
+                    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                        proc.terminate()
+            error = named_error(e)
+            if isinstance(e, JournalNotWritable):  # stopped at its first append: nothing new to keep, nothing written
+                progress(f"trace stopped: {out / 'journal.jsonl'} cannot be appended to; no file was changed")
+                raise
+            if branch_written:  # the branch is finished and written: what failed is what follows it (the plot)
+                e.finished = out / "branch.json"
+                e.unfinished = "bifurcation.png"
+                progress(f"trace stopped after the branch was finished: {out / 'branch.json'} (status ok) and "
+                         f"{out / 'branch.csv'} hold it; {out / 'bifurcation.png'} was not made (a --resume makes "
+                         "it from the journal, recomputing nothing)")
+                raise
+            if not points:  # failed before the branch was put together: keep what was finished of both parts
+                try:
+                    points = (list(sweep.result()[0]) if sweep is not None and stop is None else []) + new_points
+                except Exception:  # the sweep itself failed
+                    points = new_points
             try:
-                points = (list(sweep.result()[0]) if sweep is not None and not isinstance(e, KeyboardInterrupt)
-                          else []) + new_points
-            except Exception:  # the sweep itself failed
-                points = new_points
-        try:
-            written, kept = write_run_branch(points, out, meta("failed", error))  # never shrinks a fuller branch
-            where = f"what was finished is in {written} and the journal" + (f" ({kept})" if kept else "")
-        except OSError as w:  # a full disk, a read-only folder: the journal keeps what was finished
-            where = (f"{out / 'branch.json'} could not be written ({w.strerror or w}); "
-                     "what was finished is in the journal")
-        progress(f"trace failed: {error.splitlines()[0]}; {where}")  # (the error itself is printed once, by the caller)
+                written, kept = write_run_branch(points, out, meta("failed", error))  # never shrinks a fuller branch
+                where = f"what was finished is in {written} and the journal" + (f" ({kept})" if kept else "")
+            except OSError as w:  # a full disk, a read-only folder: the journal keeps what was finished
+                where = (f"{out / 'branch.json'} could not be written ({w.strerror or w}); "
+                         "what was finished is in the journal")
+            progress(f"trace failed; {where}")  # (its cause is printed once, by the caller, under its name)
+        if stop is not None and not isinstance(e, KeyboardInterrupt):  # a pool ended by the signal: name the signal
+            raise stop_exception(stop)(error) from e
         raise
     finally:
         if sweep is not None:

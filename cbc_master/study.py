@@ -26,6 +26,7 @@ from .journal import Journal
 from .plots import draw_branch, orbit_figure, pyplot
 from .records import PointRecord, read_branch, write_branch
 from .rig import RigConfig, RigError
+from .rig_file import FMUProblems, UsageProblems
 from .rig_file import expand_placeholders
 from .run import run_trace, stderr_progress
 from .service import EvaluationService, start_workers
@@ -61,7 +62,7 @@ def ensure_fmu(cfg: RigConfig, progress: Callable[[str], None]) -> Path:
         return fmu
     cmd = [_resolve(cfg, a) for a in st.build_command]
     if not cmd:
-        raise RigError([f"FMU {fmu} missing and the rig file's [study] has no build_command"])
+        raise FMUProblems([f"FMU {fmu} missing and the rig file's [study] has no build_command"])
     progress(f"building the FMU: {' '.join(cmd)}")
     subprocess.run(cmd, check=True, cwd=Path(cfg.source).parent, stdout=subprocess.DEVNULL)
     return fmu
@@ -175,7 +176,7 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if resume and overwrite:
-        raise RigError(["--resume and --overwrite exclude each other"])
+        raise UsageProblems(["--resume and --overwrite exclude each other"])
     fmu = ensure_fmu(cfg, progress)
     start_workers(cfg, fmu, workers)
     threading.Thread(target=pyplot, name="import-pyplot", daemon=True).start()  # needed only for the figures

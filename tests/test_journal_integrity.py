@@ -262,6 +262,63 @@ def test_a_format_1_journal_is_resumed_as_legacy_with_a_note(ref, tmp_path):
     assert branch_numbers(tmp_path / "w") == branch_numbers(out) and totals(tmp_path / "w") == totals(out)
 
 
+def test_a_checksum_stripped_from_lines_of_a_checksummed_journal_is_damage_not_legacy(ref, tmp_path):
+    """Lines of a finished run's journal (format 2) with v, run and sha256 deleted and their results
+    changed: they are not format 1 (the journal's meta line is format 2), so each is reported by its
+    number, dropped and recomputed, and the branch is the reference one (was: "20 lines of format 1 taken
+    unverified", another branch, status ok with no journal problem)."""
+    rig, out = ref
+    path, lines = copy_of(out, tmp_path / "w")
+    assert json.loads(lines[0])["kind"] == "meta" and json.loads(lines[0])["v"] == FORMAT
+    evals = [i for i, x in enumerate(lines) if '"kind": "eval"' in x]
+    assert len(evals) >= 12
+    picked = evals[len(evals) // 2 - 5: len(evals) // 2 + 5]      # ten consecutive evaluations
+    for k in picked:
+        e = {key: v for key, v in json.loads(lines[k]).items() if key not in ("v", "run", "sha256")}
+        e["result"]["A1"] *= 1.01
+        lines[k] = json.dumps(e)
+    path.write_text("\n".join(lines) + "\n")
+    r = cli("trace", "--rig", rig, "--out", tmp_path / "w", "--resume")
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert "taken unverified" not in r.stderr and "format 1" not in r.stderr, r.stderr
+    for k in picked:
+        assert f"journal: journal.jsonl line {k + 1}: no checksum" in r.stderr, r.stderr
+    assert branch_numbers(tmp_path / "w") == branch_numbers(out) and totals(tmp_path / "w") == totals(out)
+    problems = json.loads((tmp_path / "w" / "branch.json").read_text())["meta"]["journal_problems"]
+    assert [p.split(":")[0] for p in problems] == [f"journal.jsonl line {k + 1}" for k in picked]
+
+
+def test_only_the_format_1_lines_that_a_format_1_journal_began_with_are_legacy(tmp_path):
+    """A journal begun in format 1 and continued by this master: its old lines (first) are legacy, with a
+    note; a line without a checksum after a checksummed one, or anywhere in a journal whose meta line is
+    checksummed, is damage."""
+    old = [{"kind": "meta", "rig": "r"}, {"kind": "eval", "key": "a", "result": {"A1": 1.0}}]
+    path = tmp_path / "j.jsonl"
+    path.write_text("".join(json.dumps(e) + "\n" for e in old))
+    j = Journal(path, "resume")
+    j.append({"kind": "eval", "key": "b", "result": {"A1": 2.0}})
+    j.close()
+    with open(path, "a") as f:
+        f.write(json.dumps({"kind": "eval", "key": "c", "result": {"A1": 3.0}}) + "\n")
+    r = Journal(path, "resume")
+    assert set(r.evals) == {"a", "b"}
+    assert r.notes == ["j.jsonl: 2 lines (1-2) of format 1 (written before checksums) taken unverified: a changed "
+                       "digit in them cannot be detected (--overwrite recomputes them)"]
+    assert len(r.problems) == 1 and r.problems[0].startswith("j.jsonl line 4: no checksum") \
+        and r.problems[0].endswith("skipped, recomputed")
+    r.close()
+    path2 = tmp_path / "k.jsonl"
+    j = Journal(path2)
+    j.append({"kind": "meta", "rig": "r"})
+    j.close()
+    with open(path2, "a") as f:
+        f.write(json.dumps({"kind": "eval", "key": "a", "result": {"A1": 1.0}}) + "\n")
+    r = Journal(path2, "resume")
+    assert r.evals == {} and r.notes == [] and [p.split(":")[0] for p in r.problems] == ["k.jsonl line 2"]
+    assert "its meta line is of format 2" in r.problems[0]
+    r.close()
+
+
 def test_entries_of_another_run_are_dropped_by_their_fingerprint(tmp_path):
     path = tmp_path / "j.jsonl"
     mine, theirs = {"rig": "a", "fmu": "b", "corrector": "c"}, {"rig": "x", "fmu": "b", "corrector": "c"}
@@ -414,7 +471,7 @@ def test_a_failed_run_never_empties_a_finished_branch(ref, tmp_path, monkeypatch
     n_ok = len(json.loads(before["branch.json"])["points"])
     assert failed["meta"]["status"] == "failed" and 0 < len(failed["points"]) < n_ok
     assert (work / "branch.failed.csv").exists()
-    assert said[-1] == (f"trace failed: RuntimeError: corrector blew up; what was finished is in "
+    assert said[-1] == (f"trace failed; what was finished is in "
                         f"{work / 'branch.failed.json'} and the journal (branch.json keeps the earlier, more complete "
                         f"branch (status ok, {n_ok} points); this failed run's {len(failed['points'])} points are in "
                         "branch.failed.json)")

@@ -229,14 +229,15 @@ def test_options_a_run_cannot_work_with_are_refused_before_any_work(ref, tmp_pat
             assert e.value.code == 2
             assert f"argument --workers: must be an integer >= 1 (1: serial), got '{bad}'" in capsys.readouterr().err
     (tmp_path / "file").write_text("x")
-    cases = [(tmp_path / "file" / "sub", f"cannot be made, {tmp_path / 'file'} is not a folder"),
-             (Path("/proc/no-such-folder/o"), "cannot write in /proc ("),  # (even as root: tried, not inferred)
-             (tmp_path / "file", "is a file, expected a folder")]
+    # (an --out that cannot be written in is NotWritable, exit 3, as docs/cli.md says of unwritable files)
+    cases = [(tmp_path / "file" / "sub", f"cannot be made, {tmp_path / 'file'} is not a folder", 2, ""),
+             (Path("/proc/no-such-folder/o"), "cannot write in /proc (", 3, "NotWritable: "),  # (even as root)
+             (tmp_path / "file", "is a file, expected a folder", 2, "")]
     for cmd in (["trace", "--rig", str(rig)], ["reproduce", "--rig", str(rig)], ["noise-study", "--rig", str(rig)]):
-        for out, words in cases:
-            assert cli_module.main([*cmd, "--out", str(out)]) == 2
+        for out, words, code, name in cases:
+            assert cli_module.main([*cmd, "--out", str(out)]) == code
             err = capsys.readouterr().err
-            assert err.startswith(f"error: --out {out}: {words}"), (cmd, err)
+            assert err.startswith(f"error: {name}--out {out}: {words}"), (cmd, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # no output folder, no probe left
 
 
@@ -414,7 +415,7 @@ def test_a_trace_that_raises_keeps_the_finished_sweep_in_branch_json(hopf_fmu, t
     said = []
     with pytest.raises(RuntimeError, match="corrector blew up"):
         run_trace(cfg, hopf_fmu, tmp_path / "o", progress=said.append)
-    assert said[-1] == (f"trace failed: RuntimeError: corrector blew up; what was finished is in "
+    assert said[-1] == (f"trace failed; what was finished is in "
                         f"{tmp_path / 'o' / 'branch.json'} and the journal")
     doc = json.loads((tmp_path / "o" / "branch.json").read_text())
     assert doc["meta"]["status"] == "failed" and doc["meta"]["error"] == "RuntimeError: corrector blew up"
