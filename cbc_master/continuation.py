@@ -86,6 +86,60 @@ def _kick_request(p: float, gate) -> EvalRequest:
 RESOLVED_STEPS = 10
 
 
+#: a settled open-loop orbit this many times the gate's amplitude tolerance is a cycle, not the rest state
+ORBIT_OVER_TOLERANCE = 10.0
+#: the gate's measures, their tolerance keys, and what they are called in a diagnosis
+_GATE_MEASURES = (("dA1", "tol", "A1", "tol_amplitude"), ("dA0", "tol", "A0", "tol_amplitude"),
+                  ("domega", "tol_omega", "omega (relative)", "tol_omega"))
+
+
+def _scatter_limited(check: dict) -> list[tuple[str, str, float, float, float]] | None:
+    """The gate's failing measures when each failed only by the scatter of its per-period values,
+    else None (a measure still drifting, or nothing to judge). A measure fails when the change of its
+    two windows' means reaches its tolerance; that change is scatter, not drift, when it lies within 3
+    standard errors of the difference of two window means (from the periods' scatter inside the
+    windows). Why this separates the two: a drift of d per period over windows of W periods changes the
+    means by W d while its scatter inside a window gives a standard error of only about 0.9 d (W = 4;
+    less relative to W d for longer windows), so a drift lies beyond 3 standard errors; a settled
+    orbit whose per-period measures scatter changes its window means by about one standard error.
+    Then waiting longer cannot settle the gate. Returns (measure, tolerance key, change, standard
+    error, tolerance) per failing measure."""
+    failing = []
+    for key, tol_key, name, tol_name in _GATE_MEASURES:
+        c, se, tol = check.get(key, math.nan), check.get(key + "_se", math.nan), check.get(tol_key, math.nan)
+        if not (math.isfinite(c) and math.isfinite(tol)):
+            return None
+        if c < tol:
+            continue
+        if not (math.isfinite(se) and c <= 3.0 * se):
+            return None  # drifting: a longer run may settle
+        failing.append((name, tol_name, c, se, tol))
+    return failing or None
+
+
+def _sampling_diagnosis(cfg, head: str, res: EvalResult, T: float, scatter) -> tuple[str, str]:
+    """The open loop never settled although nothing drifted: its per-period measures scatter more than
+    the gate's tolerances (:func:`_scatter_limited`). On a plant without noise the scatter of a periodic
+    orbit's per-period measures comes from sampling it at dt (the zero crossings are interpolated
+    between samples, the integrals taken over samples; the scatter falls at least as dt^2, on the C
+    oscillator as dt^4), so the smaller dt named brings 3 standard errors under the tolerance even at
+    dt^2; a noisy rig ([emulator]) scatters whatever dt, and the gate's tol_sigma is its remedy."""
+    dt = cfg.dt
+    worst = min(tol / (3.0 * se) for _, _, _, se, tol in scatter)
+    dt_new = dt * math.sqrt(worst)
+    seen = "; ".join(f"{name} changed by {c:.2g} against {tol_name} {tol:.2g}, within 3 standard errors "
+                     f"({3 * se:.2g}) of its period-to-period scatter" for name, tol_name, c, se, tol in scatter)
+    head += (f"; the gate never settled although nothing drifted after {res.periods} periods of {T:.3g} s: "
+             f"between its last two windows {seen}; a period is only {T / dt:.3g} communication steps of "
+             f"[step] dt = {dt:g} s")
+    relax = "or set [measure] tol_sigma = 3 (the gate then allows for the scatter)"
+    if getattr(getattr(cfg, "file", None), "emulator", None) is not None:
+        return head + " on a noisy rig ([emulator])", "set [measure] tol_sigma = 3; or make [step] dt smaller"
+    return (head + " (the scatter of a coarsely sampled period)",
+            f"make [step] dt smaller, at most {float(f'{dt_new:.2g}'):g} s (the sampling scatter falls at least as "
+            f"dt^2); {relax}")
+
+
 def _no_cycle(cfg, p: float, res: EvalResult, alive: float) -> str | None:
     """Why a kicked run found no stable cycle, or None when it did: the cause read from the run's own
     evidence (an FMU refusal, periods not resolved by dt, fewer periods than the gate needs within
@@ -96,9 +150,15 @@ def _no_cycle(cfg, p: float, res: EvalResult, alive: float) -> str | None:
         return None
     head = (f"no stable cycle at {cfg.parameter}={p:.6g} from the kick: A1={res.A1:.3g} (alive above {alive:g}), "
             f"settled={res.settled}")
+    ol = getattr(cfg, "openloop", None)
+    tol_a = getattr(ol, "tol_amplitude", math.nan)
+    if res.settled and ORBIT_OVER_TOLERANCE * tol_a < res.A1 <= alive:  # a cycle, but below alive
+        return (f"{head}; the open loop settled on a cycle of A1={res.A1:.4g} (omega {res.omega:.4g} rad/s), below "
+                f"[openloop] alive = {alive:g}, the amplitude under which a cycle counts as gone: nothing to continue "
+                f"from (lower [openloop] alive below {res.A1:.3g}, e.g. to {0.1 * res.A1:.2g}, under the smallest cycle "
+                "the sweep should follow; or, if this small cycle is not the one wanted, make the [kick] larger)")
     err, *log = (res.error or "").splitlines() or [""]  # an FMU's refusal: its call, then its log lines
     fix = "make the [kick] larger, or move [openloop] start"
-    ol = getattr(cfg, "openloop", None)
     m = getattr(cfg, "measure", None)
     dt = getattr(cfg, "dt", None)
     if err and not err.startswith(("not settled", "no whole period")):  # an FMU call failed
@@ -122,6 +182,8 @@ def _no_cycle(cfg, p: float, res: EvalResult, alive: float) -> str | None:
                      f"[openloop] max_time = {ol.max_time:g} s, the gate needs {need} ([measure] skip + 2 x "
                      "[openloop] window)")
             fix = f"raise [openloop] max_time to at least {1.5 * (need + 1) * T:.3g} s"
+        elif (scatter := _scatter_limited(res.gate_check)) is not None:
+            head, fix = _sampling_diagnosis(cfg, head, res, T, scatter)
         else:
             head += (f"; the motion still changed after {res.periods} periods of {T:.3g} s ([openloop] max_time = "
                      f"{ol.max_time:g} s; tol_amplitude = {ol.tol_amplitude:g}, tol_omega = {ol.tol_omega:g})")
@@ -517,32 +579,89 @@ def branch_entry(service: EvaluationService, stable: PointRecord, walk_step: flo
                    "branch start from the stable orbit")[0], ""
 
 
+#: the held orbit moved less than this fraction of the way from the free stable orbit to its target:
+#: the gains are too weak to hold it (unless it moved away by more than WRONG_SIGN_MARGIN)
+FOLLOW_MARGIN = 0.25
+#: ... moved away from its target by more than this fraction of the way: kd has the wrong sign. Twice
+#: the largest outward shift the angle gain alone was seen to cause (the tyre, kp = -20, kd = +-0.01: 2.4 %)
+WRONG_SIGN_MARGIN = 0.05
+
+
+def _fmu_refusal(r: EvalResult) -> bool:
+    """Did the run end on an FMU refusal (not on the gate's own "not settled")?"""
+    return bool(r.error) and not r.error.startswith(("not settled", "no whole period"))
+
+
 def _not_held(service: EvaluationService, stable: PointRecord, walk: list[tuple[float, EvalResult]]) -> str | None:
     """Why the walk into the unstable branch says nothing about the plant, from its own evaluations,
     or None when the held orbits followed their targets (then Phi keeping its sign is the plant's:
     no unstable orbit below the stable one).
 
-    The evidence: no held orbit settled within [measure] max_time (how many periods were measured,
-    against the gate's skip + 2 windows); or the held orbit stayed where the free stable orbit is
-    (it moved less than a quarter of the way to its target: gains too weak), or moved away from its
-    target (the control feeds the motion: gains of the wrong sign); the control error, read from the
-    control's first harmonic, is then large against the target."""
+    The evidence and the rule (docs/rig-file.md, "What a run names"):
+
+    - No hold settled. If holds ended on the FMU's refusal (the plant was driven out of its range
+      although the free stable orbit runs), the control drove the motion away: a rate gain kd of the
+      wrong sign (or gains too large for dt). Else, if fewer whole periods fitted in [measure] max_time
+      than the gate needs, max_time is too short (the time it needs is named).
+    - Holds settled: at the lowest target held, f = (free A1 - held A1) / (free A1 - target), the
+      fraction of the way the held orbit moved from the free stable orbit to its target (1: on the
+      target, 0: where the free orbit is, < 0: pushed further out). Why these cut-offs: averaged to
+      one amplitude, dA/dt = h(A) + g (A_target - A) with the free orbit attracting (h' < 0), a rate
+      gain g moves the held orbit by f = g / (g + |h'|): towards the target for g > 0, away for g < 0
+      (f = -|g| / (|h'| - |g|)), by about |g| / |h'| either way while the gain is weak; the angle gain
+      kp does no work on the first harmonic and moves it only through the plant's frequency-amplitude
+      relation, a little, either way (the tyre, kp = -20 and kd = +-0.01 or 0.1: 0.8-2.4 % away). So
+      f <= -WRONG_SIGN_MARGIN (pushed out by 5 % of the way or more: twice what kp was seen to do) says
+      the wrong sign; otherwise f < FOLLOW_MARGIN says too weak (it moved, but too little to hold it or
+      to tell a sign), with the factor the averaged model says brings f to 3/4 (g / |h'| from
+      |f| / (1 - |f|) to 3: at least 9 x); f >= FOLLOW_MARGIN says the orbit followed. Following the
+      advice does not give the same verdict: a weak gain made that much larger either follows or,
+      pushed out, shows its sign; a flipped kd moves the orbit towards the target (if it is pushed
+      out again, kp moves it: the advice says so)."""
     if not walk:
         return None
     cfg = service.cfg
     m = getattr(cfg, "measure", None)
     name = cfg.parameter
+    kp, kd = getattr(cfg, "kp", math.nan), getattr(cfg, "kd", math.nan)
     settled = [(A, r) for A, r in walk if r.settled]
+    T = 2 * math.pi / stable.omega if stable.omega > 0 else math.nan
+    where = f"at {name}={stable.parameter:.6g}"
+    if not settled:
+        refused = [(A, r) for A, r in walk if _fmu_refusal(r)]
+        if refused:
+            A, r = refused[0]
+            err, *log = r.error.splitlines()
+            dt = getattr(cfg, "dt", math.nan)
+            flip = f"kd = {-kd:g}" if kd else "a kd of the sign that damps the plant"
+            return (f"{len(refused)} of the {len(walk)} held orbits entering the unstable branch {where} stopped on the "
+                    f"FMU's refusal (the first, held at A1_target={A:.4g} next to the free stable orbit's A1="
+                    f"{stable.A1:.4g}: {err}), while the free stable orbit runs: the control drove the plant away, "
+                    f"the [control] rate gain kd = {kd:g} (kp = {kp:g}) has the wrong sign for this plant, or the gains "
+                    f"are too large for [step] dt = {dt:g} s, so the walk says nothing about an unstable orbit (change "
+                    f"the sign of kd, {flip}; if that sign failed too, make the gains smaller or [step] dt smaller)"
+                    + "".join(f"\n{x}" for x in log if x.strip()))
     if not settled and m is not None:
         most = max(r.periods for _, r in walk)
         need = m.skip + 2 * m.window
-        T = 2 * math.pi / stable.omega if stable.omega > 0 else math.nan
-        return (f"none of the {len(walk)} held orbits entering the unstable branch at {name}={stable.parameter:.6g} "
-                f"settled within [measure] max_time = {m.max_time:g} s (at most {most} whole period"
-                f"{'s' if most != 1 else ''} measured; the gate needs {need}: skip + 2 x window, periods of about "
-                f"{T:.3g} s at the stable orbit): the orbit was never measured, so the walk says nothing about an "
-                "unstable orbit "
-                f"(raise [measure] max_time to at least {1.5 * (need + 1) * T:.3g} s)")
+        enough = 1.5 * (need + 1) * T
+        scatter = _scatter_limited(walk[0][1].gate_check)
+        if scatter is not None:  # held near the free orbit, the gate failed on the scatter of sampled periods
+            head, fix = _sampling_diagnosis(cfg, f"none of the {len(walk)} held orbits entering the unstable branch "
+                                                 f"{where} settled", walk[0][1], T, scatter)
+            return f"{head}, so the walk says nothing about an unstable orbit ({fix})"
+        if m.max_time < enough:
+            return (f"none of the {len(walk)} held orbits entering the unstable branch {where} "
+                    f"settled within [measure] max_time = {m.max_time:g} s (at most {most} whole period"
+                    f"{'s' if most != 1 else ''} measured; the gate needs {need}: skip + 2 x window, periods of about "
+                    f"{T:.3g} s at the stable orbit): the orbit was never measured, so the walk says nothing about an "
+                    f"unstable orbit (raise [measure] max_time to at least {enough:.3g} s)")
+        return (f"none of the {len(walk)} held orbits entering the unstable branch {where} settled within "
+                f"[measure] max_time = {m.max_time:g} s, time for {m.max_time / T:.3g} periods of the stable orbit's "
+                f"{T:.3g} s (at most {most} whole period{'s' if most != 1 else ''} measured; the gate needs {need}): "
+                f"the control kept the held motion from settling, the [control] gains kp = {kp:g}, kd = {kd:g} do not "
+                "hold it, so the walk says nothing about an unstable orbit (change the sign of kd; if that sign "
+                "failed too, make the gains smaller or [step] dt smaller)")
     if not settled:
         return None
     A, r = min(settled, key=lambda x: x[0])  # the lowest target that was held
@@ -550,24 +669,34 @@ def _not_held(service: EvaluationService, stable: PointRecord, walk: list[tuple[
     if not (gap > 0 and math.isfinite(r.A1)):
         return None
     follow = (stable.A1 - r.A1) / gap  # 1: on the target; 0: where the free orbit is; < 0: pushed away
-    if follow >= 0.25:
+    if follow >= FOLLOW_MARGIN:
         return None
-    kp, kd = getattr(cfg, "kp", math.nan), getattr(cfg, "kd", math.nan)
     unsettled = len(walk) - len(settled)
     ce = (f"; control error {r.control_error:+.3g}, {abs(r.control_error) / A:.3g} x the target"
           if math.isfinite(r.control_error) and A > 0 else "")
-    seen = (f"at {name}={stable.parameter:.6g}, A1_target={A:.4g} the held orbit had A1={r.A1:.4g}, the free "
+    seen = (f"{where}, A1_target={A:.4g} the held orbit had A1={r.A1:.4g}, the free "
             f"stable orbit's is {stable.A1:.4g}{ce}" + (f"; {unsettled} of {len(walk)} holds did not settle"
                                                        if unsettled else ""))
-    if follow < 0:
-        return (f"the held orbit did not follow its target, the control pushed it away ({seen}): the [control] gains "
-                f"kp = {kp:g}, kd = {kd:g} have the wrong sign for this plant, so the walk says nothing about an "
-                "unstable orbit (change the sign of the gains, kd first; or [step] dt if it is large against the "
-                "period)")
-    return (f"the held orbit did not follow its target, it moved only {100 * follow:.2g} % of the way ({seen}): "
-            f"the [control] gains kp = {kp:g}, kd = {kd:g} are too weak to hold it, so the walk says nothing about an "
-            "unstable orbit (make the gains larger, e.g. 10 x; or [step] dt smaller if it is large against the "
-            "period)")
+    if follow <= -WRONG_SIGN_MARGIN:
+        flip = f"kd = {-kd:g}" if kd else "a kd of the sign that damps the plant"
+        return (f"the held orbit did not follow its target, the control pushed it away, {100 * -follow:.2g} % of the "
+                f"distance from the free stable orbit to the target further out ({seen}): more than the "
+                f"{100 * WRONG_SIGN_MARGIN:g} % the angle gain alone moves it, so the [control] rate gain kd = {kd:g} "
+                f"(kp = {kp:g}) has the wrong sign for this plant, and the walk says nothing about an unstable orbit "
+                f"(change the sign of kd, {flip}: of the gains, kd is the one that acts on the amplitude; if that pushes "
+                "it out too, kp does: make kp smaller)")
+    way = "towards the target" if follow >= 0 else "away from the target"
+    if kd:
+        factor = float(f"{max(3.0 * (1.0 - abs(follow)) / max(abs(follow), 1e-3), 3.0 * (1 - FOLLOW_MARGIN) / FOLLOW_MARGIN):.2g}")
+        larger = (f"make the gains larger where they act on the amplitude: kd about {factor:g} x (kd = "
+                  f"{factor * kd:.3g}), keeping its sign")
+    else:
+        larger = "make the gains act on the amplitude: give kd a value (kp alone does no work on the orbit's amplitude)"
+    return (f"the held orbit did not follow its target, it moved only {100 * abs(follow):.2g} % of the way from the free "
+            f"stable orbit {way} ({seen}), under the {100 * FOLLOW_MARGIN:g} % a holding control moves it "
+            f"towards it, and less than the {100 * WRONG_SIGN_MARGIN:g} % outwards that would tell kd's sign: "
+            f"the [control] gains kp = {kp:g}, kd = {kd:g} are too weak to hold it (or to tell their sign), so the "
+            f"walk says nothing about an unstable orbit ({larger}; the next run tells the sign if it is wrong)")
 
 
 def _line_problem(history: list[PointRecord], ds: float, sp: float, sA: float, anchor: Anchor,

@@ -106,6 +106,8 @@ class EvalResult:
     R_sem: float = math.nan       # scatter (measure.mean_sem); what the noise leaves uncertain
     control_error: float = math.nan      # the target's radial error read from the control's first harmonic,
     control_error_sem: float = math.nan  # (kp u_psi + kd omega u_rate) / (kp^2 + (kd omega)^2), and its s.e.
+    gate_check: dict[str, float] = field(default_factory=dict)  # the gate's last comparison (GateVerdict.check):
+                                                                 # why an unsettled run did not settle
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -392,9 +394,11 @@ def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:
                               {n: math.nan for n in rig.record_names}, 0.0, 0.0, 0, "no whole period measured")
         window = ps
         settled, A1, A0, om, spread = False, ps[-1].A1, ps[-1].A0, ps[-1].omega, math.nan
+        sems_check = {}
     else:
         window = verdict.window
         settled, A1, A0, om, spread = verdict.settled, verdict.A1, verdict.A0, verdict.omega, verdict.spread
+        sems_check = dict(verdict.check) if not settled else {}
 
     def mean(attr):
         return float(np.mean([getattr(p, attr) for p in window]))
@@ -411,4 +415,4 @@ def _result(rig: Rig, tracker: PeriodTracker, verdict) -> EvalResult:
     return EvalResult(settled, A1, A0, om, mean("peak"), spread, mean("u_rms"),
                       float(max(p.u_peak for p in window)), mean("u_psi"), mean("u_rate"), mean("plant_rms"),
                       recs, 0.0, 0.0, len(tracker.periods), None if settled else "not settled within max_time",
-                      R_mean=mean("R_mean"), top=mean("top"), **sems)
+                      R_mean=mean("R_mean"), top=mean("top"), gate_check=sems_check, **sems)

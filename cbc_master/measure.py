@@ -163,6 +163,10 @@ class GateVerdict:
     omega: float
     spread: float
     window: list[PeriodStats]
+    #: what the gate compared (:func:`steady_state`): per measure (A1, A0, omega) the change of the two
+    #: windows' means (omega's relative), the standard error of that change from the periods' scatter
+    #: within the windows, and the tolerance it was held to
+    check: dict[str, float] = field(default_factory=dict)
 
 
 def steady_state(periods: list[PeriodStats], cfg: MeasureSettings) -> GateVerdict | None:
@@ -181,16 +185,21 @@ def steady_state(periods: list[PeriodStats], cfg: MeasureSettings) -> GateVerdic
     om = mean(last, "omega")
     dom = abs(om - mean(prev, "omega")) / om
     tol = cfg.tol_amplitude + cfg.tol_relative * mean(last, "A1")
+
+    def se(attr):  # standard error of the difference of the two window means
+        if W < 2:
+            return math.nan
+        return math.sqrt(np.var([getattr(p, attr) for p in last], ddof=1) / W
+                         + np.var([getattr(p, attr) for p in prev], ddof=1) / W)
+    check = dict(dA1=dA1, dA1_se=se("A1"), dA0=dA0, dA0_se=se("A0"), domega=dom, domega_se=se("omega") / om,
+                 tol=tol, tol_omega=cfg.tol_omega)
     if cfg.tol_sigma:
-        def se(attr):  # standard error of the difference of the two window means
-            return math.sqrt(np.var([getattr(p, attr) for p in last], ddof=1) / W
-                             + np.var([getattr(p, attr) for p in prev], ddof=1) / W)
         settled = (dA1 < tol + cfg.tol_sigma * se("A1") and dA0 < tol + cfg.tol_sigma * se("A0")
                    and dom < cfg.tol_omega + cfg.tol_sigma * se("omega") / om)
     else:
         settled = dA1 < tol and dA0 < tol and dom < cfg.tol_omega
     spread = float(np.std([p.A1 for p in last]))
-    return GateVerdict(settled, mean(last, "A1"), mean(last, "A0"), om, spread, last)
+    return GateVerdict(settled, mean(last, "A1"), mean(last, "A0"), om, spread, last, check)
 
 
 def extended(periods: list[PeriodStats], first: int) -> GateVerdict:
