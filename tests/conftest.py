@@ -44,6 +44,21 @@ def hopf_fmu(tmp_path_factory) -> Path:
     return build_hopf(tmp_path_factory.mktemp("hopf"))
 
 
+@pytest.fixture(scope="session")
+def small_reference_run(hopf_fmu, tmp_path_factory) -> tuple[Path, Path]:
+    """(rig file, run folder) of one uninterrupted trace of the small rig (test_cbc_master.small_rig) on
+    the hopf FMU: what every resumed, repaired or interrupted run must equal. Read it; copy it to change it."""
+    from test_cbc_master import small_rig
+
+    from cbc_master.rig import RigConfig
+    from cbc_master.run import run_trace
+
+    tmp = tmp_path_factory.mktemp("small_reference")
+    rig = small_rig(tmp, hopf_fmu)
+    run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp / "ref", progress=lambda m: None)
+    return rig, tmp / "ref"
+
+
 C_EXAMPLE = ROOT / "docs" / "examples" / "c_oscillator"
 
 

@@ -20,8 +20,6 @@ from pathlib import Path
 import pytest
 
 from cbc_master import cli as cli_module
-from cbc_master.rig import RigConfig
-from cbc_master.run import run_trace
 
 from test_cbc_master import branch_numbers, small_rig
 from test_diagnoses_and_refusals import _wait_for_evals, cli, fix_line, no_traceback, stray_files
@@ -38,12 +36,9 @@ def error_lines(err: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def ref(hopf_fmu, tmp_path_factory):
+def ref(small_reference_run):
     """A finished run of the small rig."""
-    tmp = tmp_path_factory.mktemp("interrupts")
-    rig = small_rig(tmp, hopf_fmu)
-    run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp / "ref", progress=lambda m: None)
-    return rig, tmp / "ref"
+    return small_reference_run
 
 
 # ---- N3: a signal after the branch is written does not demote it -----------------------------------

@@ -35,12 +35,9 @@ def totals(out: Path) -> tuple:
 
 
 @pytest.fixture(scope="module")
-def ref(hopf_fmu, tmp_path_factory):
+def ref(small_reference_run):
     """An uninterrupted run of the small rig: what every repaired resume must equal."""
-    tmp = tmp_path_factory.mktemp("integrity")
-    rig = small_rig(tmp, hopf_fmu)
-    run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp / "ref", progress=lambda m: None)
-    return rig, tmp / "ref"
+    return small_reference_run
 
 
 def copy_of(ref_out: Path, to: Path) -> tuple[Path, list[str]]:
