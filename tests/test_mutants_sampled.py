@@ -1040,7 +1040,11 @@ def test_the_bifurcation_plot_marks_the_open_loop_fold(hopf_fmu, tmp_path, monke
     rig = tmp_path / "fold.toml"
     rig.write_text(text)
     seen = {}
-    monkeypatch.setattr(cbc_master.run, "bifurcation_plot", lambda points, path, *a, marks, **kw: seen.update(marks))
+    def plot(points, path, *a, marks, **kw):
+        seen.update(marks)
+        Path(path).write_bytes(b"")  # a plot is a file the run then renames into place
+
+    monkeypatch.setattr(cbc_master.run, "bifurcation_plot", plot)
     meta = cbc_master.run.run_trace(RigConfig.from_toml(rig), hopf_fmu, tmp_path / "o", progress=lambda m: None)
     (alive, _), = meta["fold_bracket_open_loop"]
     assert seen == {"fold (open loop)": alive}

@@ -466,4 +466,7 @@ def test_trace_exit_codes(traced, hopf_fmu, tmp_path, capsys):
     weak = tmp_path / "weak.toml"
     weak.write_text(Path(rig).read_text().replace("start = { x = 2.0 }", "start = { x = 0.01 }"))
     code, _, err = run_cli(capsys, "trace", "--rig", weak, "--out", tmp_path / "o")
-    assert code == 3 and last(err).startswith("error: ") and "no stable cycle" in last(err)  # nothing found: 3
+    lines = err.rstrip("\n").splitlines()  # nothing found: 3, after the progress the error, then what to change
+    error = [i for i, x in enumerate(lines) if x.startswith("error: ")]
+    assert code == 3 and len(error) == 1 and "no stable cycle" in lines[error[0]]
+    assert lines[error[0] + 1:] == [last(err)] and last(err).startswith("  what to change: ")
