@@ -10,7 +10,7 @@ from pathlib import Path
 
 from .fmu import PlantFMU, UnusableFMUError, check_usable, extract_cached
 from .rig import RigConfig, RigError, check_rig, trial_run
-from .rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR, FMUProblems
+from .rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR, FMUProblems, UsageProblems
 from .fmu import FMUStepError
 from .journal import JournalError
 from .run import STOPPED, WORKER_DIED, TraceFailed, stop_signal
@@ -235,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     """The command, its failures as named errors with their exit codes (docs/cli.md)."""
     try:
+        if getattr(args, "out", None) is not None and not args.out.strip():  # (was: the current folder)
+            raise UsageProblems([f"--out {args.out!r}: empty; give the output folder (--out . for the current one)"])
         if getattr(args, "out", None) is not None:
             _check_out(args.out, may_only_read=args.cmd == "trace" and args.resume)
         return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study}[args.cmd](args)
@@ -258,16 +260,16 @@ def _run(args) -> int:
         return _error(f"NotWritable: {e.strerror}", 3, "make that folder writable, or give another --out")
     except OSError as e:
         return _error(*_os_error(e, getattr(args, "out", None)))
-    except KeyboardInterrupt as e:  # Ctrl-C, and SIGTERM (Terminated)
+    except KeyboardInterrupt as e:  # Ctrl-C, SIGTERM (Terminated) and SIGHUP (HungUp)
         return _stopped(e)
 
 
 #: the exit status of a run stopped by a signal (docs/cli.md): 128 + the signal's number, as a shell reports it
-STOP_EXIT = {"SIGINT": 130, "SIGTERM": 143}
+STOP_EXIT = {"SIGINT": 130, "SIGTERM": 143, "SIGHUP": 129}
 
 
 def _stopped(e: BaseException) -> int:
-    """A run stopped by SIGINT or SIGTERM: named, with its exit code and what to do next. The pool's
+    """A run stopped by SIGINT, SIGTERM or SIGHUP: named, with its exit code and what to do next. The pool's
     workers are shut down here (not left to the interpreter's exit)."""
     from .service import close_pools
 

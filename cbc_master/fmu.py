@@ -39,11 +39,12 @@ _IDS = itertools.count()
 # FMU's own code is caught there and becomes an FMI error status, a failed evaluation that would be
 # journaled as a result. With :func:`defer_interrupts` installed (the command line does), SIGINT during
 # an FMU call is held until the call returns and raised then, in the master's code. SIGTERM (what
-# `timeout`, batch schedulers and `docker stop` send) is handled the same way, as `Terminated`.
+# `timeout`, batch schedulers and `docker stop` send) is handled the same way, as `Terminated`, and SIGHUP
+# (the terminal or ssh session closed) as `HungUp`.
 _IN_FMU = 0
 _PENDING_INTERRUPT: type | None = None  # the exception a stop signal held during an FMU call raises
 _HOLD = 0                               # > 0: the run is writing what it finished (see hold_signals)
-#: the stop signals this process received, by name ("SIGINT", "SIGTERM"), in order
+#: the stop signals this process received, by name ("SIGINT", "SIGTERM", "SIGHUP"), in order
 RECEIVED: list[str] = []
 
 
@@ -52,9 +53,15 @@ class Terminated(KeyboardInterrupt):
     keeps the rest), reported under its own name and exit code (143)."""
 
 
+class HungUp(KeyboardInterrupt):
+    """The run was stopped by SIGHUP (its terminal or ssh session closed): handled as SIGTERM is, reported
+    under its own name and exit code (129)."""
+
+
 def stop_exception(name: str | None) -> type:
-    """The exception a stop signal (by name) raises: Terminated for SIGTERM, KeyboardInterrupt for SIGINT."""
-    return Terminated if name == "SIGTERM" else KeyboardInterrupt
+    """The exception a stop signal (by name) raises: Terminated for SIGTERM, HungUp for SIGHUP,
+    KeyboardInterrupt for SIGINT."""
+    return {"SIGTERM": Terminated, "SIGHUP": HungUp}.get(name, KeyboardInterrupt)
 
 
 def _on_sigint(signum, frame) -> None:
@@ -72,13 +79,13 @@ def _on_sigint(signum, frame) -> None:
 
 
 def defer_interrupts():
-    """Install the handler above for SIGINT and SIGTERM (in the main thread; a no-op elsewhere); returns
+    """Install the handler above for SIGINT, SIGTERM and SIGHUP (in the main thread; a no-op elsewhere); returns
     {signal: the handler it replaced} (for signal.signal, to restore them), or None."""
     import signal
     import threading
 
     if threading.current_thread() is threading.main_thread():
-        return {sig: signal.signal(sig, _on_sigint) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return {sig: signal.signal(sig, _on_sigint) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     return None
 
 
@@ -176,7 +183,14 @@ def log_summary(log: list[str], limit: int = 5) -> list[str]:
         if not parts:
             continue
         trace = parts[0].startswith("Traceback (most recent call last)")
-        text = parts[-1].strip() if trace else " ".join(x.strip() for x in parts)
+        tb = next((i for i, x in enumerate(parts) if "Traceback (most recent call last)" in x), None)
+        if trace:
+            text = parts[-1].strip()
+        elif tb is not None:  # a message, then a traceback: the message and the traceback's last line
+            before = parts[tb].split("Traceback (most recent call last)", 1)[0].strip()
+            text = " ".join([*(x.strip() for x in parts[:tb]), *([before] if before else []), parts[-1].strip()])
+        else:
+            text = " ".join(x.strip() for x in parts)
         lines.append((status(m), f"{head}: {text}" if sep else text, trace))
     errors = [x for x in lines if x[0] >= 1]
     chosen = errors or lines
@@ -210,6 +224,26 @@ class FMUStepError(RuntimeError):
 class FMURefused(FMUStepError):
     """The FMU could not be brought up: its binary does not load, it refused to make an instance
     (a GUID that does not match its binary, ...), or refused the start values or initialisation."""
+
+
+#: what a Python FMU (pythonfmu) logs when its slave module cannot be imported or its class not made
+_PYTHON_FAILURE = ("SyntaxError", "ImportError", "ModuleNotFoundError", "Traceback (most recent call last)", "py exception", "findClass", "importing the slave")
+
+
+def _instantiate_fix(log: list[str]) -> str:
+    """What to change when fmi2Instantiate made no instance, from what the FMU's log says: a GUID
+    mismatch only when the log names the GUID, Python sources that fail to import when it says so."""
+    text = "\n".join(log)
+    if "guid" in text.lower():
+        return ("a GUID in modelDescription.xml that does not match its binary means the file was edited or mixed "
+                "up: re-export the FMU")
+    if any(k in text for k in _PYTHON_FAILURE):
+        return ("the FMU's Python sources (its slave module in resources/) fail to import or to make the slave, "
+                "as its log says: fix them and re-export the FMU")
+    if text.strip():
+        return "the FMU's log says why; fix what it names, or re-export the FMU"
+    return ("the FMU logged nothing; a GUID in modelDescription.xml that does not match its binary is a common cause "
+            "(the file was edited or mixed up): re-export the FMU")
 
 
 class UnusableFMUError(ValueError):
@@ -367,8 +401,7 @@ class PlantFMU:
                 slave.instantiate(callbacks=_callbacks(), loggingOn=True)
         except Exception:  # fmpy: "Failed to instantiate model" (fmi2Instantiate returned NULL)
             raise FMURefused(f"FMU {self.path.name}: fmi2Instantiate refused to make an instance", self.log,
-                             fix="the FMU's log says why; a GUID in modelDescription.xml that does not match "
-                                 "its binary means the file was edited or mixed up: re-export the FMU") from None
+                             fix=_instantiate_fix(self.log)) from None
         self._slave = slave
         _LIVE.add(self)
         _LIBRARIES.setdefault(str(self._slave.dll._name), self._slave.dll)

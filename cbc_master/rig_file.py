@@ -589,12 +589,18 @@ def parse_rig(doc: dict, source: str = "<dict>") -> RigFile:
 def load_rig_file(path: str | Path) -> RigFile:
     path = Path(path)
     try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
+        data = path.read_bytes()
+        text = data.decode("utf-8")
+        doc = tomllib.loads(text)
     except FileNotFoundError:
         raise RigError([f"rig file {path} not found"]) from None
     except IsADirectoryError:
         raise RigError([f"rig file {path} is a folder"]) from None
+    except UnicodeDecodeError as e:  # TOML is UTF-8 (a Latin-1 degree sign, or not a text file at all)
+        line = data.count(b"\n", 0, e.start) + 1
+        raise RigError([f"{path}: not UTF-8 text (byte {e.start}, line {line}: {data[e.start:e.start + 1]!r} "
+                        f"cannot be decoded; a rig file is TOML, which is UTF-8): save it as UTF-8 (or give the "
+                        "rig file, not another file)"]) from None
     except tomllib.TOMLDecodeError as e:
         raise RigError([f"{path}: not valid TOML: {e}"]) from None
     return parse_rig(doc, str(path))

@@ -21,7 +21,7 @@ from .correctors import Corrector
 from .journal import Journal, JournalError, JournalNotWritable, canonical
 from .plots import bifurcation_plot
 from .records import PointRecord, write_branch, write_run_branch
-from .fmu import RECEIVED, PlantFMU, Terminated, hold_signals, stop_exception
+from .fmu import RECEIVED, HungUp, PlantFMU, Terminated, hold_signals, stop_exception
 from .rig import RigConfig, RigError, trial_run
 from .rig_file import UsageProblems
 from .service import Cost, EvaluationService, start_workers
@@ -65,17 +65,21 @@ def _trailing_fix(message: str) -> str | None:
 
 #: how a run that was stopped is named (branch.json's error, the command line's ``error:`` line)
 STOPPED = {"SIGINT": "Interrupted: stopped by Ctrl-C (SIGINT)",
-           "SIGTERM": "Terminated: stopped by SIGTERM (what timeout, a batch scheduler or docker stop sends)"}
+           "SIGTERM": "Terminated: stopped by SIGTERM (what timeout, a batch scheduler or docker stop sends)",
+           "SIGHUP": "HungUp: stopped by SIGHUP (its terminal or ssh session was closed; nohup, screen or tmux keep "
+                     "a run going)"}
 WORKER_DIED = ("WorkerDied: a worker process ended abruptly while the run waited for it (killed by a signal, or "
                "by the out-of-memory killer)")
 
 
 def stop_signal(e: BaseException) -> str | None:
-    """The stop signal that ended a run ("SIGINT", "SIGTERM"), or None: from the exception, or, for a
+    """The stop signal that ended a run ("SIGINT", "SIGTERM", "SIGHUP"), or None: from the exception, or, for a
     pool whose workers died, from a signal this process received (a signal sent to the process group,
     as `timeout` and Ctrl-C do, ends the workers too, and their pool may report first)."""
     from concurrent.futures.process import BrokenProcessPool
 
+    if isinstance(e, HungUp):
+        return "SIGHUP"
     if isinstance(e, Terminated):
         return "SIGTERM"
     if isinstance(e, KeyboardInterrupt):
@@ -267,7 +271,23 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
     expected = {"rig": cfg.fingerprint(), "fmu": fmu_fingerprint(fmu), "corrector": corrector.name}
     # every journal line carries these short fingerprints: a damaged meta line is rebuilt when they match
     stamp = {"rig": expected["rig"][:16], "fmu": expected["fmu"]["sha256"][:16], "corrector": corrector.name}
-    journal = Journal(out / "journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"), stamp)
+    # everything that can refuse the run is checked before the folder is touched (an --overwrite
+    # discards the earlier run's files only once this run really starts): the rig against the FMU, the
+    # workers or scheduler, the FMU brought up once as the sweep's kick will be (check does the same: a
+    # refusal -- GUID, binary, start values, initialisation -- stops here with the FMU's own words, once;
+    # its own instance: the service's may hold the anchor states of an earlier run in this process)
+    if scheduler is None:
+        start_workers(cfg, fmu, workers)  # their start-up overlaps this process's own FMU instance's
+    service = EvaluationService(cfg, fmu, None, workers=workers, scheduler=scheduler)
+    try:
+        trial_run(cfg, PlantFMU(service.rig.fmu.path, unzip_dir=service.unzip_dir, instance_name="trial"))
+        journal = Journal(out / "journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"), stamp)
+    except BaseException:
+        service.close()
+        raise
+    service.journal = journal
+    if resume and not journal.existed:  # legitimate (a run that never started), but not silent
+        progress(f"nothing to resume in {out}: starting a new run")
     try:
         for line in journal.notes + journal.problems:
             progress(f"journal: {line}")
@@ -300,9 +320,9 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                      f"fingerprints of its {n} intact entries")
         elif first is None:
             stray = sorted(p.name for p in out.glob("branch.*"))
-            if overwrite:
-                for name in stray:
-                    (out / name).unlink()
+            if overwrite:  # (branch.failed.* among them) and the plot of the branch whose data goes now
+                for name in stray + ["bifurcation.png"]:
+                    (out / name).unlink(missing_ok=True)
             elif stray and not journal.existed and journal.path.exists():  # there, with nothing in it
                 raise JournalError(f"{out} holds the branch files of an earlier run ({', '.join(stray)}) and an empty "
                                    f"journal ({journal.path.name}: no meta line, nothing to resume): pass --overwrite "
@@ -317,11 +337,9 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
             journal.drop_foreign()
             for line in journal.problems[known:]:  # lines stamped by another run: reported like any damage
                 progress(f"journal: {line}")
-        if scheduler is None:
-            start_workers(cfg, fmu, workers)  # their start-up overlaps this process's own FMU instance's
-        service = EvaluationService(cfg, fmu, journal, workers=workers, scheduler=scheduler)
     except BaseException:
         journal.abandon()  # a journal this run made that holds only its meta line would block the rerun
+        service.close()
         raise
     c = cfg.continuation
     t0 = time.perf_counter()
@@ -352,10 +370,6 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
     new_points: list[PointRecord] = []
     branch_written = False  # the finished branch is in branch.csv/json (status ok): nothing may demote it
     try:
-        # the FMU brought up once as the sweep's kick will be (check does the same): a refusal (GUID,
-        # binary, start values, initialisation) stops here with the FMU's own words, once
-        # (its own instance: the service's may hold the anchor states of an earlier run in this process)
-        trial_run(cfg, PlantFMU(service.rig.fmu.path, unzip_dir=service.unzip_dir, instance_name="trial"))
         sweep = _SweepBeside(service, journal, progress)
         if sweep.finished is not None and not sweep.finished[0]:  # serial: fail before the trace, as it is known
             raise no_stable_orbit(sweep.finished[2])

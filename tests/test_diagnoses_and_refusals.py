@@ -92,8 +92,9 @@ def test_a_guid_that_does_not_match_the_binary_is_refused_by_check_and_trace_in_
     no_traceback(t.stderr)
     log_lines = [x for x in t.stderr.splitlines() if "00000000-1111-2222-3333-444444444444" in x]
     assert len(log_lines) == 1, t.stderr  # printed once, not by every layer the failure passes
-    meta = json.loads((out / "branch.json").read_text())["meta"]
-    assert meta["status"] == "failed" and "fmi2Instantiate" in meta["error"]
+    # refused before any work (the trial instance is brought up before the folder is touched, so an
+    # --overwrite of a finished run discards nothing): no branch files, no journal to block the rerun
+    assert not list(out.glob("branch*")) and not (out / "journal.jsonl").exists()
     assert stray_files(out) == []
 
 

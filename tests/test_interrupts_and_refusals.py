@@ -143,7 +143,8 @@ def test_the_documented_exit_codes_of_the_stop_signals_are_the_commands():
     text = docs_text()
     assert "130 stopped by Ctrl-C (SIGINT, `Interrupted`)" in text
     assert "143 stopped by SIGTERM (`Terminated`" in text
-    assert cli_module.STOP_EXIT == {"SIGINT": 130, "SIGTERM": 143}
+    assert "129 stopped by SIGHUP (`HungUp`" in text
+    assert cli_module.STOP_EXIT == {"SIGINT": 130, "SIGTERM": 143, "SIGHUP": 129}
 
 
 # ---- N5 (a): an --out that cannot be written ---------------------------------------------------------
