@@ -13,7 +13,7 @@ from .rig import RigConfig, RigError, check_rig, trial_run
 from .rig_file import CORRECTOR_HELP, DEFAULT_CORRECTOR, FMUProblems, UsageProblems
 from .fmu import FMUStepError
 from .journal import JournalError
-from .run import STOPPED, WORKER_DIED, TraceFailed, stop_signal
+from .run import STOPPED, TraceFailed, stop_signal, worker_died
 from .service import ServiceSetupError
 
 
@@ -250,8 +250,10 @@ def _run(args) -> int:
     except BrokenProcessPool as e:
         if stop_signal(e) is not None:  # the workers ended by the signal that stops the run (its process group)
             return _stopped(e)
-        return _error(WORKER_DIED, 3, "continue the run with --resume (finished evaluations are in the journal); "
-                      "with fewer --workers if memory ran out")
+        from .service import dead_worker_signals
+
+        error, fix = worker_died(getattr(e, "worker_signals", None) or dead_worker_signals())
+        return _error(error, 3, fix)
     except OutNotWritable as e:
         import errno
 

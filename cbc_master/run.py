@@ -70,6 +70,26 @@ STOPPED = {"SIGINT": "Interrupted: stopped by Ctrl-C (SIGINT)",
                      "a run going)"}
 WORKER_DIED = ("WorkerDied: a worker process ended abruptly while the run waited for it (killed by a signal, or "
                "by the out-of-memory killer)")
+#: the signals of a process that crashed (as against one killed): a plant FMU's own fault
+CRASH_SIGNALS = ("SIGSEGV", "SIGABRT", "SIGBUS", "SIGFPE", "SIGILL")
+
+
+def worker_died(signals: list[str]) -> tuple[str, str]:
+    """(error, what to change) for a pool whose worker died, from the signals its workers died of."""
+    crashed = [s for s in signals if s in CRASH_SIGNALS]
+    if crashed:
+        return (f"WorkerDied: a worker process crashed ({crashed[0]}) while it ran the plant FMU: the FMU crashed "
+                "its process",
+                "a --resume meets the same crash at the same evaluation: check the FMU (cbc-master check), fix it, "
+                "or move the [sweep]/[continuation] window away from where it crashes")
+    if "SIGKILL" in signals:
+        return ("WorkerDied: a worker process was killed (SIGKILL: by hand, or by the out-of-memory killer) while "
+                "the run waited for it",
+                "continue the run with --resume (finished evaluations are in the journal); with fewer --workers "
+                "if memory ran out")
+    return (WORKER_DIED + (f" ({', '.join(signals)})" if signals else ""),
+            "continue the run with --resume (finished evaluations are in the journal); with fewer --workers if "
+            "memory ran out")
 
 
 def stop_signal(e: BaseException) -> str | None:
@@ -97,7 +117,11 @@ def named_error(e: BaseException) -> str:
     if stop is not None:
         return STOPPED[stop]
     if isinstance(e, BrokenProcessPool):
-        return WORKER_DIED
+        from .service import dead_worker_signals
+
+        if not hasattr(e, "worker_signals"):  # read now: the pool is shut down before the command reports
+            e.worker_signals = dead_worker_signals()
+        return worker_died(e.worker_signals)[0]
     return f"{type(e).__name__}: {e}"
 
 

@@ -56,6 +56,15 @@ def _evaluate_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, re
     return _evaluator(cfg, fmu_path, unzip_dir).evaluate(req).to_dict()
 
 
+class _Pool(ProcessPoolExecutor):
+    """A process pool that remembers every worker it started: when one dies, the pool forgets its workers,
+    and what the dead one died of (its exit signal) is what names the failure."""
+
+    def _spawn_process(self):
+        super()._spawn_process()
+        self.started = {**getattr(self, "started", {}), **self._processes}  # pid -> process
+
+
 _POOLS: dict[int, ProcessPoolExecutor] = {}
 
 
@@ -64,8 +73,11 @@ def _shared_pool(workers: int) -> ProcessPoolExecutor:
     trace and then its cross-checks: starting workers costs seconds each time); closed at exit.
     Workers keep their FMU instances between services of the same rig and FMU."""
     pool = _POOLS.get(workers)
-    if pool is None or getattr(pool, "_broken", False):
-        pool = _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+    if pool is not None and getattr(pool, "_broken", False):
+        _DEAD.extend(_died_of(pool))  # what broke it, for the report (the pool is replaced now)
+        pool = None
+    if pool is None:
+        pool = _POOLS[workers] = _Pool(workers, mp_context=mp.get_context("spawn"),
                                                      initializer=_watch_parent, initargs=(os.getpid(),))
     return pool
 
@@ -100,6 +112,33 @@ def start_workers(cfg: RigConfig, fmu_path: str | Path, workers: int) -> None:
     for _ in range(workers):
         pool.submit(_warm_worker, cfg, str(fmu_path), unzip_dir)
 
+
+_DEAD: list[str] = []  # the signals the workers of replaced broken pools died of
+
+
+def _died_of(pool: ProcessPoolExecutor) -> list[str]:
+    import signal
+
+    names = []
+    for proc in list(getattr(pool, "started", {}).values()):
+        if proc.exitcode is None:  # a broken pool ends its workers: give the dead one time to be reaped
+            proc.join(timeout=0.5)
+        code = proc.exitcode
+        if code is not None and code < 0:
+            try:
+                names.append(signal.Signals(-code).name)
+            except ValueError:
+                names.append(f"signal {-code}")
+    return names
+
+
+def dead_worker_signals() -> list[str]:
+    """The signals the shared pools' dead workers died of, as the operating system reports them
+    ("SIGSEGV" for a plant FMU that crashed its process, "SIGKILL" for one killed by hand or by the
+    out-of-memory killer): what names a broken pool's cause. Read once: the list is then emptied."""
+    names = _DEAD + [n for pool in list(_POOLS.values()) for n in _died_of(pool)]
+    _DEAD.clear()
+    return names
 
 @atexit.register
 def close_pools() -> None:
