@@ -20,9 +20,9 @@ from .continuation import branch_entry, kicked_orbit, open_loop_sweep, trace
 from .correctors import Corrector
 from .journal import Journal, JournalError, JournalNotWritable, canonical
 from .plots import bifurcation_plot
-from .records import PointRecord, write_branch, write_run_branch
+from .records import PointRecord, write_run_branch
 from .fmu import RECEIVED, HungUp, PlantFMU, Terminated, hold_signals, stop_exception
-from .rig import RigConfig, RigError, trial_run
+from .rig import RigConfig, trial_run
 from .rig_file import UsageProblems
 from .service import Cost, EvaluationService, start_workers
 
@@ -435,8 +435,8 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                               fix=_trailing_fix(first))
         if len(new_points) == 1:  # one point is not a branch: a partial result is never a success
             p0 = new_points[0]
-            raise TraceFailed(f"the unstable branch did not continue from its start ({cfg.parameter}={p0.parameter:.5g}, "
-                              f"A1={p0.A1:.5g}): down: {reasons.get('down')}; up: {reasons.get('up')} "
+            raise TraceFailed(f"the unstable branch did not continue from its start "
+                              f"({cfg.parameter}={p0.parameter:.5g}, A1={p0.A1:.5g}): down: {reasons.get('down')}; up: {reasons.get('up')} "
                               f"(what was traced is in {out / 'branch.json'})")
         done = meta("ok")
         if not service.rig.tunable:

@@ -78,7 +78,7 @@ def _shared_pool(workers: int) -> ProcessPoolExecutor:
         pool = None
     if pool is None:
         pool = _POOLS[workers] = _Pool(workers, mp_context=mp.get_context("spawn"),
-                                                     initializer=_watch_parent, initargs=(os.getpid(),))
+                                       initializer=_watch_parent, initargs=(os.getpid(),))
     return pool
 
 
@@ -117,6 +117,7 @@ _DEAD: list[str] = []  # the signals the workers of replaced broken pools died o
 
 
 def _died_of(pool: ProcessPoolExecutor) -> list[str]:
+    """The exit signals of a broken pool's workers (those still running are being ended by the pool)."""
     import signal
 
     names = []
@@ -136,9 +137,10 @@ def dead_worker_signals() -> list[str]:
     """The signals the shared pools' dead workers died of, as the operating system reports them
     ("SIGSEGV" for a plant FMU that crashed its process, "SIGKILL" for one killed by hand or by the
     out-of-memory killer): what names a broken pool's cause. Read once: the list is then emptied."""
-    names = _DEAD + [n for pool in list(_POOLS.values()) for n in _died_of(pool)]
+    names = _DEAD + [n for pool in list(_POOLS.values()) if getattr(pool, "_broken", False) for n in _died_of(pool)]
     _DEAD.clear()
     return names
+
 
 @atexit.register
 def close_pools() -> None:

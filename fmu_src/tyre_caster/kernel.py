@@ -293,8 +293,6 @@ def _rear_res_e(W, m, p, x, s, B, cnt, ex):
 @njit(cache=True)
 def _b_edge(p, s):
     """B (rear) or -A (front) fixed by the no-kink condition with the relaxation zone."""
-    a = p[P_A]
-    sig = p[P_SIG]
     return -s * p[P_CEDGE]
 
 
