@@ -118,9 +118,12 @@ def _trace(args) -> int:
 
     cfg = RigConfig.from_toml(args.rig)
     corrector = make_corrector(args.corrector, cfg.continuation) if args.corrector else None
-    meta = run_trace(cfg, _fmu_path(args, cfg), args.out, resume=args.resume, overwrite=args.overwrite,
-                     workers=args.workers,
-                     scheduler=args.scheduler, corrector=corrector)
+    fmu = _fmu_path(args, cfg)
+    n = cfg.continuation.max_points
+    with _display(args, "trace", bound=f"at most {2 * n} CBC points: {n} each way") as live:
+        meta = run_trace(cfg, fmu, args.out, resume=args.resume, overwrite=args.overwrite,
+                         workers=args.workers,
+                         scheduler=args.scheduler, corrector=corrector, progress=live.log)
     print(f"{meta['evaluations']} plant evaluations, {meta['sim_time']:.0f} s simulated, "
           f"{meta['wall_time']:.0f} s wall; results in {args.out}")
     return 0
@@ -129,8 +132,9 @@ def _trace(args) -> int:
 def _reproduce(args) -> int:
     from .study import reproduce
 
-    n = reproduce(args.rig, args.out, quick=args.quick, resume=args.resume, overwrite=args.overwrite,
-                  workers=args.workers)
+    with _display(args, "reproduce", bound="a study's stages: trace, separatrices, cross-checks, report") as live:
+        n = reproduce(args.rig, args.out, quick=args.quick, resume=args.resume, overwrite=args.overwrite,
+                      workers=args.workers, progress=live.log)
     print(f"study done in {n['wall_time']:.0f} s; report: {args.out}/report.md")
     return 0
 
@@ -138,10 +142,49 @@ def _reproduce(args) -> int:
 def _noise_study(args) -> int:
     from .noise_study import noise_study
 
-    doc = noise_study(args.rig, args.out, reference=args.reference, levels=args.levels, quick=args.quick,
-                      workers=args.workers, resume=args.resume, overwrite=args.overwrite)
+    with _display(args, "noise-study", total=_noise_levels(args), unit="levels", unit_done=_level_done) as live:
+        doc = noise_study(args.rig, args.out, reference=args.reference, levels=args.levels, quick=args.quick,
+                          workers=args.workers, resume=args.resume, overwrite=args.overwrite, progress=live.log)
     print(f"noise study done in {doc['wall_time']:.0f} s; table: {args.out}/noise_study.md")
     return 0
+
+
+def _display(args, title: str, **kw):
+    """The live progress display of a long command (cbc_master.live_progress; docs/cli.md, "Progress"):
+    drawn when stderr is a terminal, else today's timestamped lines; --quiet and --log as documented."""
+    from .live_progress import live_display
+
+    if args.log and (Path(args.log).is_dir() or not Path(args.log).parent.is_dir()):
+        raise UsageError(f"--log {args.log}: " + ("is a folder, expected a file" if Path(args.log).is_dir() else
+                                                  f"its folder {Path(args.log).parent} does not exist"))
+    return live_display(None, title, quiet=args.quiet, log_file=args.log, **kw)
+
+
+def _noise_levels(args) -> int | None:
+    """How many levels noise-study will run (for the time left), or None when the rig file does not say
+    (its own errors are reported by the study, as before)."""
+    if args.levels:
+        return len(args.levels)
+    try:
+        ns = RigConfig.from_toml(args.rig).file.noise_study
+    except Exception:
+        return None
+    return None if ns is None else len(ns.quick_levels if args.quick else ns.levels)
+
+
+def _level_done(msg: str) -> bool:
+    """A noise-study log line that ends a level (its summary, or its failed trace)."""
+    import re
+
+    return bool(re.match(r"noise level \S+: (\d+ CBC points|the trace failed)", msg))
+
+
+def _progress_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quiet", action="store_true",
+                   help="no live display and no progress lines: only warnings and errors on stderr")
+    p.add_argument("--log", metavar="FILE",
+                   help="append the timestamped progress lines to FILE (stderr then keeps only warnings, and the "
+                        "live display on a terminal)")
 
 
 PACKAGED_RIG = "the tyre rig file packaged with shimmy_fmu"
@@ -165,6 +208,7 @@ def build_parser(rig_default: str | None = None) -> argparse.ArgumentParser:
     t.add_argument("--corrector", choices=list(CORRECTOR_HELP), metavar="NAME",
                    help=f"overrides the rig file's [continuation] corrector (default there: {DEFAULT_CORRECTOR}). "
                         + "; ".join(f"{k}: {v}" for k, v in CORRECTOR_HELP.items()))
+    _progress_options(t)
     r = sub.add_parser("reproduce", help="the whole study of the rig's [study] section (the paper's results)")
     r.add_argument("--rig", default=rig_default,
                    help="rig file with a [study] section (default: the tyre rig file packaged with shimmy_fmu)")
@@ -174,6 +218,7 @@ def build_parser(rig_default: str | None = None) -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true", help="discard the study in --out and run it anew")
     r.add_argument("--workers", type=_workers, default=2, help="worker processes (the sweep, the trace and the "
                    "cross-checks share them)")
+    _progress_options(r)
     n = sub.add_parser("noise-study", help="trace the branch on an emulated noisy rig at the levels of the rig's "
                                            "[noise_study] and compare with the clean branch")
     n.add_argument("--rig", default=rig_default, help="rig file with a [noise_study] section (default: the tyre's)")
@@ -184,6 +229,7 @@ def build_parser(rig_default: str | None = None) -> argparse.ArgumentParser:
     n.add_argument("--resume", action="store_true", help="continue an interrupted study")
     n.add_argument("--overwrite", action="store_true", help="discard earlier noisy traces in OUT/noise/")
     n.add_argument("--workers", type=_workers, default=2, help="worker processes of each level's trace")
+    _progress_options(n)
     c = sub.add_parser("check", help="check a rig file against an FMU and exit")
     c.add_argument("--fmu", help="plant FMU (default: [fmu] path of the rig file)")
     c.add_argument("--rig", required=True, help="rig file (TOML)")

@@ -250,6 +250,10 @@ class LocalRunner:
         return out
 
 
+#: functions called with each new EvaluationService (a live progress display reads its ``cost``: live_progress)
+SERVICE_CREATED: list[Callable[["EvaluationService"], None]] = []
+
+
 class EvaluationService:
     def __init__(self, cfg: RigConfig, fmu_path: str | Path, journal: Journal | None = None, workers: int = 1,
                  scheduler: str | None = None, unzip_dir: str | Path | None = None):
@@ -289,6 +293,8 @@ class EvaluationService:
                                         "order: run with --workers 1")
             self._pool = _shared_pool(workers)
             self._workers = workers
+        for hook in SERVICE_CREATED:
+            hook(self)
 
     @property
     def rig(self) -> Rig:

@@ -710,6 +710,7 @@ def test_the_noise_study_command_says_how_long_it_took_and_where_its_table_is(mo
     monkeypatch.setattr(cbc_master.noise_study, "noise_study", study)
     assert main(["noise-study", "--rig", str(TYRE_RIG), "--out", str(tmp_path), "--levels", "0.5", "2",
                  "--workers", "1"]) == 0
+    assert callable(seen.pop("progress"))  # the live display's callback (cbc_master.live_progress)
     assert seen == dict(rig=str(TYRE_RIG), out=str(tmp_path), reference=None, levels=[0.5, 2.0], quick=False,
                         workers=1, resume=False, overwrite=False)
     assert capsys.readouterr().out.strip().splitlines()[-1] == f"noise study done in 12 s; table: {tmp_path}/noise_study.md"

@@ -366,6 +366,7 @@ def test_reproduce_hands_its_options_to_the_study_and_maps_errors_to_exit_codes(
     code = cli.main(["reproduce", "--rig", "r.toml", "--out", "o", "--quick", "--resume", "--workers", "3"])
     out, err = capsys.readouterr()
     assert code == 0 and out == "study done in 12 s; report: o/report.md\n" and err == ""
+    assert callable(seen.pop("progress"))  # the live display's callback (cbc_master.live_progress)
     assert seen == dict(rig="r.toml", out="o", quick=True, resume=True, overwrite=False, workers=3)
     cli.main(["reproduce", "--overwrite"])
     capsys.readouterr()
