@@ -501,6 +501,18 @@ def _accept(service: EvaluationService, prob: Problem, sol, history: list[PointR
     return _point(cert, corrector.name, p_new, A1t, service.cost - c0, note), None
 
 
+def solve_point(service: EvaluationService, prob: Problem, corrector: Corrector, history: list[PointRecord] = (),
+                note: str = "") -> PointRecord | None:
+    """One CBC point of `prob`, solved and accepted (certified) as the trace accepts its points, with the
+    cost of its attempts; None when the corrector finds no root. Why public: a study that places points
+    itself (the chart's fold tracking) gets exactly the trace's points."""
+    c0 = service.cost.copy()
+    sol = corrector.solve(service, prob)
+    if sol is None:
+        return None
+    return _accept(service, prob, sol, list(history), corrector, prob.anchor, c0, note + sol.note)[0]
+
+
 def certificate_offset(service: EvaluationService, A1: float) -> float:
     """Amplitude offset of the certificate's held orbits from the branch: large enough to stand out
     of the noise, small enough for the linear regime."""
@@ -880,4 +892,4 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
 
 
 __all__ = ["SweepResult", "Certificate", "open_loop_sweep", "enter_unstable_branch", "branch_entry", "trace",
-           "certify"]
+           "certify", "solve_point"]

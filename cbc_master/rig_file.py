@@ -461,6 +461,61 @@ class NoiseStudy(Section):
         "", "levels of `noise-study --quick`", default_factory=lambda: [1.0])
 
 
+class Chart(Section):
+    """``cbc-master chart``: the stability chart over a second parameter, slice by slice (chart.py)."""
+
+    parameter: str = _unit("", "the second parameter: an FMU parameter (fixed or tunable), set as a start value of "
+                               "every cold start of a slice")
+    values: list[Finite] = _unit("second parameter", "the slices: at least 3 values, increasing")
+    start_value: Finite = _unit("second parameter", "the slice traced in full first (the rig file's own settings "
+                                "must trace there); one of values")
+    quick_values: list[Finite] = _unit("second parameter", "the slices of `chart --quick` (start_value among them); "
+                                       "empty: values", default_factory=list)
+    hopf_amplitude: Positive = _unit("angle", "amplitude of the small held-then-released oscillation whose growth "
+                                     "rate locates the Hopf point: small enough for the linear regime (the Hopf "
+                                     "point found moves with it as the branch does at this amplitude)")
+    hopf_periods: Annotated[float, Strict(), Field(allow_inf_nan=False), Ge(4), Le(1000)] = _unit(
+        "periods", "released periods of each growth-rate measurement", default=20.0)
+    hopf_tolerance: Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(0.1)] = _unit(
+        "1", "the Hopf search ends when its bracket is this fraction of the parameter wide", default=1e-4)
+    hopf_width: Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Le(1)] = _unit(
+        "1", "half-width of the first Hopf bracket around the predicted point, fraction of the parameter",
+        default=0.03)
+    fold_offsets: list[Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Lt(1)]] = _unit(
+        "1", "fold tracking: the CBC points that start a slice's fold, below the predicted fold amplitude by these "
+             "fractions of it (then a short trace through the fold)", default_factory=lambda: [0.08, 0.04])
+    fold_points: Annotated[int, Strict(), Ge(2), Le(100)] = _unit(
+        "", "fold tracking: most CBC points of the short trace through the fold", default=12)
+    robustness: bool = _unit("", "trace every slice's unstable branch from its fold down to [continuation] A1_min "
+                                 "(the robustness map); false: Hopf and fold curves only", default=True)
+    critical_command: list[str] = _unit("", "optional independent check: a command printing JSON `{\"V_cr\": ..}` for "
+                                            "one slice, `{value}` replaced by the slice's value (placeholders "
+                                            "expanded)", default_factory=list)
+
+    @field_validator("critical_command")
+    @classmethod
+    def _known_placeholders(cls, v: list[str]) -> list[str]:
+        for a in v:
+            _check_placeholders(a.replace("{value}", ""))
+        return v
+
+    @model_validator(mode="after")
+    def _slices(self) -> "Chart":
+        problems = []
+        for name, vals in (("values", self.values), ("quick_values", self.quick_values)):
+            if name == "quick_values" and not vals:
+                continue
+            if len(vals) < 3:
+                problems.append(f"{name}={vals}: at least 3 slices")
+            if any(b <= a for a, b in zip(vals, vals[1:])):
+                problems.append(f"{name}={vals}: must be increasing")
+            if self.start_value not in vals:
+                problems.append(f"start_value={self.start_value} must be one of {name}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+
 class RigFile(Section):
     """The whole rig file."""
 
@@ -480,6 +535,7 @@ class RigFile(Section):
     continuation: Continuation
     study: Study | None = None
     noise_study: NoiseStudy | None = _unit("", "settings of `cbc-master noise-study`", default=None)
+    chart: Chart | None = _unit("", "settings of `cbc-master chart`", default=None)
 
     @model_validator(mode="after")
     def _cross(self) -> "RigFile":
@@ -501,6 +557,10 @@ class RigFile(Section):
             for label, v, _ in self.study.orbits:
                 if not lo <= v <= hi:
                     problems.append(f"study.orbits {label}: {v} outside [parameter] range [{lo}, {hi}]")
+        if self.chart is not None:
+            if self.chart.parameter == self.signals.parameter:
+                problems.append(f"chart.parameter={self.chart.parameter!r} is the bifurcation parameter ([signals] "
+                                "parameter): the chart's second parameter must be another one")
         ns = self.noise_study
         if ns is not None:
             for part, model in (("measure", MeasureSettings), ("continuation", Continuation)):
@@ -657,7 +717,8 @@ def reference_markdown() -> str:
                 ("on_orbit_start", OnOrbitStart), ("measure", MeasureSettings), ("emulator", Emulator),
                 ("openloop", OpenLoop),
                 ("continuation", Continuation), ("continuation.plot", Plot), ("study", Study),
-                ("study.map", RegionMap), ("study.quick", QuickOverrides), ("noise_study", NoiseStudy)]
+                ("study.map", RegionMap), ("study.quick", QuickOverrides), ("noise_study", NoiseStudy),
+                ("chart", Chart)]
     lines = ["<!-- generated by cbc_master.rig_file.reference_markdown(); edit the models, not this table -->", ""]
     for name, model in sections:
         lines += [f"### [{name}]", ""]

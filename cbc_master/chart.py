@@ -1,0 +1,746 @@
+"""The stability chart in two parameters (``cbc-master chart``): slice by slice along a second parameter,
+the Hopf point of the rest state, the fold of cycles and the unstable branch between them.
+
+Why slices and tracking: a slice is the seed's question at one value of a design parameter (a caster
+length, a load). The first slice (``[chart] start_value``) is traced in full, as ``trace`` does; every
+other slice starts from the slices before it: its Hopf point is searched around the value extrapolated
+from them, its fold is *tracked* (a few CBC points on the unstable side just below the predicted fold
+amplitude, then a short pseudo-arclength trace through the fold, stopped one point past it) instead of
+entering the branch again from an open-loop sweep; its unstable branch (the robustness map: the size of
+the disturbance that throws the straight motion into the cycle) is traced from the fold down only where
+``[chart] robustness`` asks for it.
+
+Everything is measured, plant-agnostic: the Hopf point is where the growth rate of a small held-then-
+released oscillation changes sign (a regula falsi on that rate), not the plant's own linear analysis,
+which the chart only prints beside it (``[chart] critical_command``) as the independent check.
+
+Parallel work and resumption: the slices above and below the first one form two chains, each slice
+depending only on the slices before it in its chain; the chains run at once on the evaluation pool (or
+a Dask cluster), and every evaluation is journaled per slice, so a killed chart resumes slice by slice
+and point by point, and the chart is the same however it ran.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import subprocess
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .continuation import solve_point, trace
+from .correctors import Corrector, Problem, make_corrector
+from .evaluation import Anchor, EvalRequest
+from .journal import Journal
+from .records import PointRecord, growth_rate, read_branch, write_atomic, write_branch
+from .rig import RigConfig, RigError
+from .rig_file import UsageProblems, expand_placeholders, parse_rig
+from .run import TraceFailed, fmu_fingerprint, run_trace, stderr_progress
+from .service import Cost, EvaluationService, start_workers
+
+Progress = Callable[[str], None]
+
+
+class ChartFailed(RuntimeError):
+    """Some slices of the chart could not be made: the chart is written (status ``partial``) with the
+    reason of each failed slice, and the command fails (a partial chart is never a success)."""
+
+
+# ---- the Hopf point from measurements ----------------------------------------------------------------
+@dataclass
+class HopfPoint:
+    """Where small released oscillations neither grow nor decay: the Hopf point of the rest state."""
+
+    parameter: float
+    omega: float
+    bracket: tuple[float, float]           # parameters of the last rates of opposite sign
+    rates: list[tuple[float, float]]       # (parameter, growth rate [1/s]) of every release, in order
+    evaluations: int
+    sim_time: float
+
+
+def release_rate(service: EvaluationService, parameter: float, amplitude: float, omega: float,
+                 periods: float) -> tuple[float, float]:
+    """(growth rate of a small oscillation [1/s], its frequency): held at `amplitude` by the control,
+    then released for `periods` periods; the rate is fitted to the released periods after the first
+    quarter (which still carry the switch-off transient of the other modes)."""
+    r = service.evaluate([EvalRequest(parameter, amplitude, 0.0, omega, release=periods)])[0]
+    skip = max(1, len(r.release_amplitudes) // 4)
+    return growth_rate(r, skip=skip), (r.omega if math.isfinite(r.omega) and r.omega > 0 else omega)
+
+
+def hopf_point(service: EvaluationService, guess: float, omega: float, amplitude: float, periods: float,
+               width: float, tolerance: float, progress: Progress = lambda m: None) -> tuple[HopfPoint | None, str]:
+    """The parameter where the growth rate of small released oscillations changes sign, by regula falsi
+    (Illinois) from a bracket around `guess` (half-width `width` x |guess|, widened towards the root the
+    two rates extrapolate to until their signs differ), until the bracket is `tolerance` x |parameter|
+    wide. Why this measure: below and above a Hopf point the rest state's leading pair of eigenvalues
+    has a real part of either sign; a held oscillation small enough for the linear regime, released,
+    grows or decays at that rate. Returns (point, "") or (None, why)."""
+    lo_r, hi_r = service.cfg.parameter_range
+    c0 = service.cost.copy()
+    rates: list[tuple[float, float]] = []
+
+    def rate(p: float) -> float:
+        nonlocal omega
+        g, omega = release_rate(service, p, amplitude, omega, periods)
+        rates.append((p, g))
+        return g
+
+    h = width * max(abs(guess), 1e-12)
+    a, b = max(lo_r, guess - h), min(hi_r, guess + h)
+    fa, fb = rate(a), rate(b)
+    for _ in range(8):  # widen towards the root the two rates extrapolate to until their signs differ
+        if not (math.isfinite(fa) and math.isfinite(fb)):
+            return None, (f"no growth rate measured near {service.cfg.parameter}={guess:.5g} (a release gave fewer "
+                          "than three periods: raise [chart] hopf_periods)")
+        if fa * fb <= 0:
+            break
+        root = a - fa * (b - a) / (fb - fa) if fb != fa else 0.5 * (a + b)
+        h *= 2.0
+        centre = float(np.clip(root, lo_r, hi_r))
+        na, nb = max(lo_r, centre - h), min(hi_r, centre + h)
+        if (na, nb) == (a, b):
+            break
+        a, b = na, nb
+        fa, fb = rate(a), rate(b)
+        progress(f"Hopf search: growth rates {fa:+.3g} / {fb:+.3g} 1/s at {service.cfg.parameter}={a:.5g} / {b:.5g}")
+    if not fa * fb <= 0:
+        return None, (f"the growth rate of small oscillations kept its sign over {service.cfg.parameter} in "
+                      f"[{a:.5g}, {b:.5g}] (rates {fa:+.3g} / {fb:+.3g} 1/s): no Hopf point found there")
+    x, side = 0.5 * (a + b), 0
+    scale = max(abs(a), abs(b), 1e-3 * (hi_r - lo_r))  # (a Hopf point at zero: relative to the range)
+    for _ in range(40):  # Illinois: the end kept twice in a row has its rate halved (no stalling end)
+        if fa == fb or abs(b - a) <= tolerance * scale:
+            break
+        x = (a * fb - b * fa) / (fb - fa)
+        fx = rate(x)
+        if not math.isfinite(fx):
+            return None, f"no growth rate measured at {service.cfg.parameter}={x:.6g}"
+        if fx == 0:
+            break
+        if fx * fb > 0:
+            b, fb = x, fx
+            if side == -1:
+                fa *= 0.5
+            side = -1
+        else:
+            a, fa = x, fx
+            if side == +1:
+                fb *= 0.5
+            side = +1
+    dc = service.cost - c0
+    lo, hi = sorted((a, b))
+    return HopfPoint(float(x), float(omega), (float(lo), float(hi)), rates, dc.evaluations, dc.sim_time), ""
+
+
+# ---- the fold from CBC points -------------------------------------------------------------------------
+@dataclass
+class Fold:
+    """The fold of cycles of a slice: the smallest parameter along the traced branch, refined by the
+    parabola through it and its two neighbours along the branch where that parabola turns between them."""
+
+    parameter: float
+    A1: float
+    A0: float
+    omega: float
+    method: str
+
+
+def fold_of(ordered: list[PointRecord]) -> Fold | None:
+    """The fold of the CBC points `ordered` along the branch (None without points). Why the parabola only
+    between the neighbours: a smooth fold is a parabola in A1, which three points place better than the
+    lowest of them; a corner (the tyre's full-sliding onset) is not, and there the lowest point stands."""
+    pts = [p for p in ordered if math.isfinite(p.parameter) and math.isfinite(p.A1)]
+    if not pts:
+        return None
+    i = int(np.argmin([p.parameter for p in pts]))
+    tip = pts[i]
+    if 0 < i < len(pts) - 1:
+        a, c = pts[i - 1], pts[i + 1]
+        A = np.array([a.A1, tip.A1, c.A1])
+        V = np.array([a.parameter, tip.parameter, c.parameter])
+        if len(set(A.tolist())) == 3:
+            c2, c1, c0 = np.polyfit(A - tip.A1, V, 2)
+            if c2 > 0:
+                s = -c1 / (2 * c2)
+                if min(A - tip.A1) <= s <= max(A - tip.A1):
+                    return Fold(float(c0 - c1 * c1 / (4 * c2)), float(tip.A1 + s), tip.A0, tip.omega,
+                                "parabola through the lowest CBC point and its two neighbours along the branch")
+    return Fold(tip.parameter, tip.A1, tip.A0, tip.omega, "the lowest CBC point along the branch")
+
+
+def unstable_part(ordered: list[PointRecord], fold: Fold) -> list[PointRecord]:
+    """The CBC points of `ordered` (along the branch) on the small-amplitude side of the fold: below its
+    amplitude and not past the turn, by decreasing amplitude."""
+    i = int(np.argmin([p.parameter for p in ordered]))
+    before, after = ordered[: i + 1], ordered[i:]
+    side = before if np.mean([p.A1 for p in before]) <= np.mean([p.A1 for p in after]) else after
+    return sorted((p for p in side if p.A1 <= fold.A1 + 1e-15), key=lambda p: -p.A1)
+
+
+# ---- one slice --------------------------------------------------------------------------------------
+@dataclass
+class Prediction:
+    """What the slices before a slice say about it: its Hopf point and fold, and the shape of the branch
+    below the fold: (parameter - fold) / (Hopf - fold) over amplitude / fold amplitude, by increasing
+    amplitude (0 at the fold, 1 at the Hopf point, whatever the sign and scale of the parameter)."""
+
+    hopf: float
+    hopf_omega: float
+    fold: Fold
+    profile: tuple[tuple[float, ...], tuple[float, ...]]
+
+    def parameter_at(self, A1: float) -> float:
+        """The parameter the predicted branch has at amplitude A1 below the fold."""
+        y = float(np.interp(A1 / self.fold.A1, *self.profile))
+        return self.fold.parameter + y * (self.hopf - self.fold.parameter)
+
+    def moved_to(self, hopf: float, omega: float) -> "Prediction":
+        """The prediction with the Hopf point measured at last: the fold keeps its predicted distance from it."""
+        f = self.fold
+        fold = Fold(hopf - (self.hopf - f.parameter), f.A1, f.A0, f.omega * omega / self.hopf_omega, f.method)
+        return Prediction(hopf, omega, fold, self.profile)
+
+
+@dataclass
+class SliceResult:
+    value: float
+    start: bool
+    hopf: dict | None = None
+    fold: dict | None = None
+    branch: list[dict] = field(default_factory=list)   # the unstable branch below the fold, by decreasing A1
+    fold_points: list[dict] = field(default_factory=list)  # the CBC points that placed the fold
+    linear: dict | None = None
+    cost: dict = field(default_factory=dict)           # per stage: evaluations, sim_time, wall_time
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None and self.hopf is not None and self.fold is not None
+
+
+def _point_row(p: PointRecord) -> dict:
+    return {"parameter": p.parameter, "A1": p.A1, "A0": p.A0, "omega": p.omega, "A1_target": p.A1_target,
+            "stability": p.stability, "evaluations": p.evaluations, "sim_time": p.sim_time}
+
+
+def _stage(dc: Cost, wall: float) -> dict:
+    return {"evaluations": dc.evaluations, "sim_time": dc.sim_time, "wall_time": wall}
+
+
+def slice_config(cfg: RigConfig, name: str, value: float) -> RigConfig:
+    """The rig at one slice: the second parameter a start value of every cold start, no study sections
+    (a slice's journal then depends on what its evaluations depend on, not on the chart's own settings)."""
+    doc = cfg.file.model_dump(mode="python")
+    doc["start"] = {**doc["start"], name: float(value)}
+    for key in ("study", "noise_study", "chart"):
+        doc[key] = None
+    out = RigConfig(parse_rig(doc, f"{cfg.source} [chart] {name}={value:g}"), cfg.source)
+    out.fmu = cfg.fmu
+    return out
+
+
+def _slice_name(name: str, value: float) -> str:
+    return f"{name}={value:.10g}"
+
+
+def _extrapolate(xs: list[float], ys: list[float], x: float) -> float:
+    """Linear extrapolation from the last two (x, y), or the last y alone."""
+    if len(xs) >= 2 and xs[-1] != xs[-2]:
+        return ys[-1] + (ys[-1] - ys[-2]) * (x - xs[-1]) / (xs[-1] - xs[-2])
+    return ys[-1]
+
+
+def predict(done: list[SliceResult], value: float) -> Prediction | None:
+    """The next slice from the slices before it along its chain (nearest last), each quantity linearly
+    extrapolated from the nearest two: the Hopf point and its frequency, the fold's distance from the
+    Hopf point, its amplitude, mean and frequency; the branch shape of the nearest slice."""
+    good = [s for s in done if s.ok][-2:]
+    if not good:
+        return None
+    q = [s.value for s in good]
+    ex = lambda ys: _extrapolate(q, ys, value)  # noqa: E731
+    hopf = ex([s.hopf["parameter"] for s in good])
+    w_h = ex([s.hopf["omega"] for s in good])
+    width = ex([s.hopf["parameter"] - s.fold["parameter"] for s in good])
+    fold = Fold(hopf - width, ex([s.fold["A1"] for s in good]), ex([s.fold["A0"] for s in good]),
+                w_h * ex([s.fold["omega"] / s.hopf["omega"] for s in good]), "predicted")
+    last = good[-1]
+    Vf, Af, Vh = last.fold["parameter"], last.fold["A1"], last.hopf["parameter"]
+    prof = {(b["A1"] / Af, (b["parameter"] - Vf) / (Vh - Vf)) for b in last.branch + last.fold_points
+            if b["A1"] < Af and math.isfinite(b["parameter"]) and Vh != Vf}
+    prof |= {(0.0, 1.0), (1.0, 0.0)}
+    xs, ys = zip(*sorted(prof))
+    return Prediction(hopf, w_h, fold, (xs, ys))
+
+
+def track_fold(service: EvaluationService, pred: Prediction, offsets: list[float], max_points: int,
+               corrector: Corrector, progress: Progress) -> tuple[list[PointRecord], str]:
+    """A slice's fold from its prediction: CBC points at fixed target amplitudes below the predicted fold
+    amplitude (by `offsets`, furthest first; the parameter where the predicted branch has them), then a
+    pseudo-arclength trace from them through the fold, ended at the first point past it: up the
+    amplitude when the points lie on the unstable side (the parameter moves towards the fold as the
+    amplitude grows), down when the fold lies below them (they are on the other side, past it).
+    Returns the points along the branch and "" or why the fold was not passed."""
+    cfg = service.cfg
+    c = cfg.continuation
+    K = corrector.harmonics
+    lo, hi = cfg.parameter_range
+    f = pred.fold
+    points: list[PointRecord] = []
+    targets = [f.A1 * (1.0 - off) for off in sorted(offsets, reverse=True)]
+    step = f.A1 * max(offsets)
+    misses = 0
+    while targets and len(points) < len(offsets) + 3:
+        A_t = targets.pop(0)
+        V_t = pred.parameter_at(A_t)
+        if points:  # from the point before it, as the predicted branch moves between the two amplitudes
+            V_t += points[-1].parameter - pred.parameter_at(points[-1].A1_target)
+        V_t = float(np.clip(V_t, lo, hi))
+        anchor = Anchor(V_t, A_t, f.A0, f.omega, c.anchor_time, K)
+        prob = Problem("parameter", V_t, A_t, c.dV, f.A0, f.omega, anchor, (lo, hi), K,
+                       release=c.certificate_periods)
+        pt = solve_point(service, prob, corrector, points, "fold tracking, ")
+        if pt is None:
+            # no orbit at this amplitude: the fold lies below it. Halfway to the last point found, or, with
+            # none found yet, a step further down (a few times at most)
+            misses += 1
+            if misses > 4:
+                break
+            progress(f"fold tracking: no orbit at A1_target={A_t:.4g} near {cfg.parameter}={V_t:.5g}: the fold lies lower")
+            targets.insert(0, 0.5 * (A_t + points[-1].A1_target) if points else A_t - step)
+            continue
+        progress(f"fold tracking: {cfg.parameter}={pt.parameter:.5g} A1={pt.A1:.5g} ({pt.evaluations} evaluations)")
+        points.append(pt)
+        points.sort(key=lambda p: p.A1_target)
+        if not targets and len(points) < 2:
+            targets.append(A_t - step)
+    if len(points) < 2:
+        return points, (f"fewer than two CBC points near the predicted fold ({cfg.parameter}={f.parameter:.5g}, "
+                        f"A1={f.A1:.4g}) to trace through it from")
+    a, b = points[-2], points[-1]
+    towards_hopf = (pred.hopf - f.parameter) * (b.parameter - a.parameter) > 0  # moving away from the fold
+    if towards_hopf:  # past the fold already (on its far side): the fold lies below, trace down through it
+        progress("fold tracking: the points lie past the fold; tracing down through it")
+        points.reverse()
+    A1_max = max(c.A1_max or 0.0, 1.5 * f.A1)
+    new, why = trace(service, points, -1 if towards_hopf else +1, c.A1_step, c.A1_min, A1_max, c.dV,
+                     c.anchor_time, corrector, max_points=max_points, progress=progress, arclength=c.arclength,
+                     parameter_window=(lo, hi), points_after_fold=0)
+    points += new
+    return points, ("" if why.startswith("0 points past the fold") else f"the short trace did not pass a fold: {why}")
+
+
+def trace_down(service: EvaluationService, below_fold: list[PointRecord], corrector: Corrector,
+               progress: Progress) -> tuple[list[PointRecord], str]:
+    """The unstable branch from the points below the fold (decreasing amplitude) down to A1_min."""
+    cfg = service.cfg
+    c = cfg.continuation
+    lo, hi = cfg.parameter_range
+    new, why = trace(service, below_fold, -1, c.A1_step, c.A1_min, math.inf, c.dV, c.anchor_time, corrector,
+                     max_points=c.max_points, progress=progress, arclength=c.arclength, parameter_window=(lo, hi))
+    return new, why
+
+
+@dataclass
+class ChartRun:
+    """What every slice of one chart run shares (the command's options and the chart's settings)."""
+
+    cfg: RigConfig
+    fmu: str
+    folder: Path
+    mode: str                  # the journals' mode: "new", "resume" or "overwrite"
+    workers: int
+    scheduler: str | None
+    corrector_name: str
+    progress: Progress
+
+    @property
+    def settings(self):
+        return self.cfg.file.chart
+
+    def corrector(self) -> Corrector:
+        return make_corrector(self.corrector_name, self.cfg.continuation)
+
+
+def _service(run: ChartRun, scfg: RigConfig, where: Path) -> tuple[EvaluationService, Journal]:
+    stamp = {"rig": scfg.fingerprint()[:16], "fmu": fmu_fingerprint(run.fmu)["sha256"][:16],
+             "corrector": run.corrector_name}
+    journal = Journal(where / "journal.jsonl", run.mode, stamp)
+    journal.drop_foreign()
+    for line in journal.problems:
+        run.progress(f"journal: {line}")
+    try:
+        service = EvaluationService(scfg, run.fmu, journal, workers=run.workers, scheduler=run.scheduler)
+    except BaseException:
+        journal.close()
+        raise
+    return service, journal
+
+
+def _hopf_stage(run: ChartRun, service: EvaluationService, res: SliceResult, guess: float, omega: float,
+                say: Progress) -> None:
+    ch = run.settings
+    t0 = time.perf_counter()
+    c0 = service.cost.copy()
+    hopf, why = hopf_point(service, guess, omega, ch.hopf_amplitude, ch.hopf_periods, ch.hopf_width,
+                           ch.hopf_tolerance, say)
+    res.cost["hopf"] = _stage(service.cost - c0, time.perf_counter() - t0)
+    if hopf is None:
+        res.error = f"Hopf point: {why}"
+        return
+    res.hopf = {"parameter": hopf.parameter, "omega": hopf.omega, "bracket": list(hopf.bracket),
+                "rates": [list(r) for r in hopf.rates]}
+    say(f"Hopf point {run.cfg.parameter}={hopf.parameter:.6g} (omega {hopf.omega:.4g} rad/s; "
+        f"{hopf.evaluations} evaluations, {hopf.sim_time:.0f} s simulated)")
+
+
+def start_slice(run: ChartRun, value: float) -> SliceResult:
+    """The first slice: the whole trace of the rig file's settings there (as ``trace``), its fold from the
+    branch, then its Hopf point searched around the branch's own approach to zero amplitude."""
+    from .study import branch_order, extrapolate_to_zero_amplitude
+
+    name = run.settings.parameter
+    where = run.folder / _slice_name(name, value)
+    say = lambda m: run.progress(f"[{name}={value:g}] {m}")  # noqa: E731
+    scfg = slice_config(run.cfg, name, value)
+    res = SliceResult(value, True)
+    t0 = time.perf_counter()
+    try:
+        meta = run_trace(scfg, run.fmu, where / "trace", resume=run.mode == "resume",
+                         overwrite=run.mode == "overwrite", workers=run.workers, scheduler=run.scheduler,
+                         corrector=run.corrector(), progress=say)
+    except TraceFailed as e:
+        res.error = f"trace: {e}"
+        return res
+    res.cost["trace"] = {"evaluations": meta["evaluations"], "sim_time": meta["sim_time"],
+                         "wall_time": time.perf_counter() - t0}
+    _, points = read_branch(where / "trace" / "branch.json")
+    ordered = branch_order(points)
+    fold = fold_of(ordered)
+    if fold is None:
+        res.error = "trace: no CBC point"
+        return res
+    res.fold = asdict(fold)
+    below = unstable_part(ordered, fold)
+    res.branch = [_point_row(p) for p in below]
+    say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method})")
+    low = sorted(below, key=lambda p: p.A1)[:4]
+    guess, _ = extrapolate_to_zero_amplitude([p.A1 for p in low], [p.parameter for p in low])
+    if not math.isfinite(guess):
+        guess = low[0].parameter if low else fold.parameter
+    service, journal = _service(run, scfg, where)
+    try:
+        _hopf_stage(run, service, res, guess, low[0].omega if low else fold.omega, say)
+    finally:
+        service.close()
+        journal.close()
+    return res
+
+
+def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> SliceResult:
+    """A slice from the slices before it: Hopf point, tracked fold, and (robustness) the branch below it."""
+    name = run.settings.parameter
+    where = run.folder / _slice_name(name, value)
+    say = lambda m: run.progress(f"[{name}={value:g}] {m}")  # noqa: E731
+    res = SliceResult(value, False)
+    pred = predict(before, value)
+    if pred is None:
+        res.error = "not attempted: no slice before it along its chain has a Hopf point and a fold"
+        return res
+    scfg = slice_config(run.cfg, name, value)
+    service, journal = _service(run, scfg, where)
+    corrector = run.corrector()
+    try:
+        _hopf_stage(run, service, res, pred.hopf, pred.hopf_omega, say)
+        if res.hopf is None:
+            return res
+        pred = pred.moved_to(res.hopf["parameter"], res.hopf["omega"])  # from the Hopf point measured now
+        say(f"predicted fold {run.cfg.parameter}={pred.fold.parameter:.5g} A1={pred.fold.A1:.5g}")
+        t0, c0 = time.perf_counter(), service.cost.copy()
+        points, why = track_fold(service, pred, run.settings.fold_offsets, run.settings.fold_points, corrector, say)
+        res.cost["fold"] = _stage(service.cost - c0, time.perf_counter() - t0)
+        res.fold_points = [_point_row(p) for p in points]
+        fold = fold_of(points) if not why else None
+        if fold is None:
+            res.error = f"fold: {why or 'no CBC point'}"
+            return res
+        res.fold = asdict(fold)
+        say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method}; "
+            f"{res.cost['fold']['evaluations']} evaluations)")
+        below = unstable_part(points, fold)
+        if run.settings.robustness and len(below) >= 2:
+            t0, c0 = time.perf_counter(), service.cost.copy()
+            new, why = trace_down(service, below, corrector, say)
+            res.cost["branch"] = _stage(service.cost - c0, time.perf_counter() - t0)
+            say(f"branch down: {why}")
+            below = below + new
+        res.branch = [_point_row(p) for p in below]
+        write_branch(points + below[len(unstable_part(points, fold)):], where, "branch",
+                     {"slice": {name: value}, "hopf": res.hopf, "fold": res.fold})
+    finally:
+        service.close()
+        journal.close()
+    return res
+
+
+def run_chain(run: ChartRun, first: SliceResult, values: list[float]) -> list[SliceResult]:
+    """Slices one after the other away from the first one; each predicted from the ones before it."""
+    done = [first]
+    out = []
+    for v in values:
+        res = tracked_slice(run, v, done)
+        out.append(res)
+        if res.ok:
+            done.append(res)
+    return out
+
+
+# ---- the independent linear check ----------------------------------------------------------------------
+def linear_checks(cfg: RigConfig, values: list[float]) -> dict[float, dict | str]:
+    """The rig's `[chart] critical_command` at every slice ({value} replaced), run at once in their own
+    processes: value -> its JSON, or why it failed. Empty without a command."""
+    cmd = cfg.file.chart.critical_command
+    if not cmd:
+        return {}
+    base = Path(cfg.source).parent
+    procs = {}
+    for v in values:
+        args = [expand_placeholders(a.replace("{value}", repr(float(v))), base) for a in cmd]
+        procs[v] = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                    cwd=base)
+    out: dict[float, dict | str] = {}
+    for v, p in procs.items():
+        so, se = p.communicate()
+        try:
+            out[v] = json.loads(so) if p.returncode == 0 else f"exit {p.returncode}: {se.strip()[-300:]}"
+        except json.JSONDecodeError as e:
+            out[v] = f"not JSON ({e})"
+    return out
+
+
+# ---- the chart ---------------------------------------------------------------------------------------
+def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False, resume: bool = False,
+          overwrite: bool = False, workers: int = 2, scheduler: str | None = None,
+          progress: Progress = stderr_progress) -> dict:
+    """Make the chart of the rig file's ``[chart]`` section into ``out`` (chart.json, chart.csv, chart.png,
+    chart.md; the slices' journals and branches in ``out/chart/``). Raises ChartFailed (after writing the
+    chart, status ``partial``) when a slice failed."""
+    from .study import ensure_fmu
+
+    t_start = time.perf_counter()
+    cfg = RigConfig.from_toml(rig_path)
+    ch = cfg.file.chart
+    if ch is None:
+        raise RigError([f"{rig_path}: no [chart] section (chart needs one)"])
+    if resume and overwrite:
+        raise UsageProblems(["--resume and --overwrite exclude each other"])
+    values = list(ch.quick_values or ch.values) if quick else list(ch.values)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageProblems([f"--out {out}: is a file, expected a folder"])
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.study is not None:
+        fmu = str(ensure_fmu(cfg, progress))
+    elif cfg.fmu:
+        fmu = cfg.fmu
+    else:
+        raise RigError([f"{rig_path}: [fmu] path missing"])
+    # the slices' rig settings are checked against the FMU before any work (a second parameter the FMU
+    # does not have, or cannot take as a start value, is refused by name here)
+    from .fmu import PlantFMU
+    from .rig import check_rig
+
+    desc = PlantFMU(fmu, instance_name="chart-check")
+    try:
+        problems = check_rig(slice_config(cfg, ch.parameter, ch.start_value), desc)
+    finally:
+        desc.close()
+    if problems:
+        raise RigError([f"[chart] parameter={ch.parameter!r}: {p}" for p in problems])
+    mode = "resume" if resume else ("overwrite" if overwrite else "new")
+    corrector = cfg.continuation.corrector
+    run = ChartRun(cfg, fmu, out / "chart", mode, workers, scheduler, corrector, progress)
+    start_workers(slice_config(cfg, ch.parameter, ch.start_value), fmu, workers) if scheduler is None else None
+    linear: dict = {}
+    from threading import Thread
+
+    lin_thread = Thread(target=lambda: linear.update(linear_checks(cfg, values)), daemon=True)
+    lin_thread.start()
+    progress(f"chart: {len(values)} slices of {ch.parameter} in [{values[0]:g}, {values[-1]:g}], first at "
+             f"{ch.start_value:g}")
+    first = start_slice(run, ch.start_value)
+    below = sorted((v for v in values if v < ch.start_value), reverse=True)
+    above = sorted(v for v in values if v > ch.start_value)
+    if workers > 1 or scheduler:
+        with ThreadPoolExecutor(2, thread_name_prefix="chart-chain") as pool:
+            chains = [pool.submit(run_chain, run, first, vs) for vs in (below, above)]
+            results = [first] + [r for f in chains for r in f.result()]
+    else:
+        results = [first] + run_chain(run, first, below) + run_chain(run, first, above)
+    results.sort(key=lambda s: s.value)
+    lin_thread.join()
+    for s in results:
+        lv = linear.get(s.value)
+        s.linear = lv if isinstance(lv, dict) else ({"error": lv} if lv else None)
+    doc = chart_document(cfg, results, quick, time.perf_counter() - t_start)
+    write_chart(out, cfg, doc)
+    progress(f"chart written to {out / 'chart.json'} ({doc['status']}) in {doc['wall_time']:.0f} s")
+    if doc["status"] != "ok":
+        failed = [f"{ch.parameter}={s['value']:g}: {s['error']}" for s in doc["slices"] if s["error"]]
+        raise ChartFailed(f"{len(failed)} of {len(results)} slices failed (the chart is written, status partial): "
+                          + "; ".join(failed))
+    return doc
+
+
+def chart_document(cfg: RigConfig, results: list[SliceResult], quick: bool, wall: float) -> dict:
+    ch = cfg.file.chart
+    slices = [asdict(s) for s in results]
+    for s in slices:
+        lin, hopf = s["linear"], s["hopf"]
+        if lin and "V_cr" in lin and hopf:
+            s["hopf_vs_linear"] = hopf["parameter"] / lin["V_cr"] - 1.0
+    cost = {}
+    for stage in ("trace", "hopf", "fold", "branch"):
+        c = [s["cost"][stage] for s in slices if stage in s["cost"]]
+        if c:
+            cost[stage] = {"slices": len(c), **{k: float(np.mean([x[k] for x in c])) for k in c[0]}}
+    return {"status": "ok" if all(s.ok for s in results) else "partial", "parameter": cfg.parameter,
+            "second_parameter": ch.parameter, "start_value": ch.start_value, "quick": quick,
+            "corrector": cfg.continuation.corrector, "settings": ch.model_dump(mode="json"),
+            "cost_per_slice": cost, "wall_time": wall, "slices": slices}
+
+
+CSV_COLUMNS = ("value", "start", "hopf_parameter", "hopf_omega", "linear_parameter", "hopf_vs_linear", "fold_parameter",
+               "fold_A1", "branch_points", "lowest_A1", "evaluations", "sim_time", "error")
+
+
+def _csv(doc: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_COLUMNS)
+    nan = math.nan
+    for s in doc["slices"]:
+        h, f, lin = s["hopf"] or {}, s["fold"] or {}, s["linear"] or {}
+        w.writerow([s["value"], s["start"], h.get("parameter", nan), h.get("omega", nan), lin.get("V_cr", nan),
+                    s.get("hopf_vs_linear", nan), f.get("parameter", nan), f.get("A1", nan), len(s["branch"]),
+                    min((b["A1"] for b in s["branch"]), default=nan),
+                    sum(c["evaluations"] for c in s["cost"].values()), sum(c["sim_time"] for c in s["cost"].values()),
+                    s["error"] or ""])
+    return buf.getvalue()
+
+
+def amplitude_grid(doc: dict, n: int = 60) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The unstable cycle's amplitude over the bistable region: per slice with a branch, A1 at n
+    parameters from its fold (position 0) to its Hopf point (position 1, amplitude 0), interpolated along
+    its branch: (parameter, second parameter, A1) arrays of shape (slices, n), or None."""
+    rows = []
+    for s in doc["slices"]:
+        h, f, b = s["hopf"], s["fold"], s["branch"]
+        if not (h and f and len(b) >= 2):
+            continue
+        pts = sorted([(f["parameter"], f["A1"])] + [(x["parameter"], x["A1"]) for x in b] + [(h["parameter"], 0.0)])
+        V = np.linspace(f["parameter"], h["parameter"], n)
+        rows.append((V, np.full(n, s["value"]), np.interp(V, [p for p, _ in pts], [a for _, a in pts])))
+    if len(rows) < 2:
+        return None
+    return tuple(np.array([r[i] for r in rows]) for i in range(3))  # type: ignore[return-value]
+
+
+def chart_figure(doc: dict, path: Path, scale: float, unit: str) -> None:
+    from .plots import pyplot
+
+    plt = pyplot()
+    P, Q = doc["parameter"], doc["second_parameter"]
+    sl = doc["slices"]
+    fig, ax = plt.subplots(figsize=(8.5, 6))
+    hq = [(s["value"], s["hopf"]["parameter"]) for s in sl if s["hopf"]]
+    fq = [(s["value"], s["fold"]["parameter"]) for s in sl if s["fold"]]
+    both = [(s["value"], s["fold"]["parameter"], s["hopf"]["parameter"]) for s in sl if s["fold"] and s["hopf"]]
+    if both:
+        q, lo, hi = map(np.array, zip(*both))
+        ax.fill_betweenx(q, lo, hi, color="0.88", label="bistable (stable rest state and stable cycle)")
+    grid = amplitude_grid(doc)
+    if grid is not None:
+        V, Qg, A = grid
+        cs = ax.contourf(V, Qg, scale * A, levels=12, cmap="viridis", alpha=0.85)
+        fig.colorbar(cs, ax=ax, label=f"unstable cycle amplitude A1 [{unit}] (the tolerable disturbance)")
+        ax.contour(V, Qg, scale * A, levels=cs.levels, colors="k", linewidths=0.3)
+    if hq:
+        ax.plot([v for _, v in hq], [q for q, _ in hq], "r-o", ms=4, label="Hopf point (CBC: small releases)")
+    if fq:
+        ax.plot([v for _, v in fq], [q for q, _ in fq], "b-s", ms=4, label="fold of cycles (CBC, tracked)")
+    lin = [(s["value"], s["linear"]["V_cr"]) for s in sl if s["linear"] and "V_cr" in s["linear"]]
+    if lin:
+        ax.plot([v for _, v in lin], [q for q, _ in lin], "k+", ms=9, label="linear critical value (plant's own)")
+    st = [s for s in sl if s["start"] and s["fold"]]
+    for s in st:
+        ax.axhline(s["value"], color="0.5", ls=":", lw=0.8)
+    ax.set_xlabel(P)
+    ax.set_ylabel(Q)
+    ax.set_title(f"stability chart in ({P}, {Q}) by control-based continuation", fontsize=10)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=130)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def chart_markdown(doc: dict, scale: float, unit: str) -> str:
+    P, Q = doc["parameter"], doc["second_parameter"]
+    f = lambda x, d=5: "n/a" if x is None or not math.isfinite(x) else f"{x:.{d}g}"  # noqa: E731
+    lines = ["## Stability chart (`cbc-master chart`)", "",
+             f"Slices of `{Q}`; in each, the Hopf point of the rest state (where small released oscillations neither "
+             f"grow nor decay), the fold of cycles (tracked from the slices before it; the slice {Q} = "
+             f"{doc['start_value']:g} traced in full) and the unstable branch below the fold. Status: "
+             f"**{doc['status']}**, wall time {doc['wall_time']:.0f} s. Figure: `chart.png`; data: `chart.json`, "
+             "`chart.csv`.", "",
+             f"| {Q} | Hopf {P} | linear {P}_cr | Hopf vs linear | fold {P} | fold A1 | lowest A1 | evaluations | "
+             "simulated s |", "|---|---|---|---|---|---|---|---|---|"]
+    for s in doc["slices"]:
+        h, fo, lin = s["hopf"] or {}, s["fold"] or {}, s["linear"] or {}
+        ev = sum(c["evaluations"] for c in s["cost"].values())
+        sim = sum(c["sim_time"] for c in s["cost"].values())
+        low = min((b["A1"] for b in s["branch"]), default=math.nan)
+        rel = s.get("hopf_vs_linear")
+        lines.append(f"| {s['value']:g}{' (full trace)' if s['start'] else ''} | {f(h.get('parameter'), 6)} | "
+                     f"{f(lin.get('V_cr'), 6)} | {'n/a' if rel is None else f'{100 * rel:+.3f} %'} | "
+                     f"{f(fo.get('parameter'), 6)} | {f(scale * fo['A1'], 4) if fo else 'n/a'} {unit} | "
+                     f"{f(scale * low, 3)} {unit} | {ev} | {sim:.0f} |"
+                     + (f" failed: {s['error']}" if s["error"] else ""))
+    c = doc["cost_per_slice"]
+    lines += ["", "Cost per slice (mean): " + "; ".join(
+        f"{k} {v['evaluations']:.1f} evaluations, {v['sim_time']:.0f} s simulated ({v['slices']} slices)"
+        for k, v in c.items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def write_chart(out: Path, cfg: RigConfig, doc: dict) -> None:
+    """chart.json, chart.csv, chart.md and chart.png into `out`; the chart section of an existing
+    report.md (reproduce's) replaced by the new one."""
+    st = cfg.study
+    scale, unit = (st.angle_scale, st.angle_unit) if st else (cfg.continuation.plot.scale, cfg.continuation.plot.unit)
+    write_atomic(out / "chart.json", json.dumps(doc, indent=1, default=float, allow_nan=True))
+    write_atomic(out / "chart.csv", _csv(doc))
+    md = chart_markdown(doc, scale, unit)
+    write_atomic(out / "chart.md", md)
+    chart_figure(doc, out / "chart.png", scale, unit)
+    report = out / "report.md"
+    if report.is_file():
+        text = report.read_text()
+        head = md.splitlines()[0]
+        if head in text:
+            i = text.index(head)
+            j = text.find("\n## ", i + len(head))
+            text = text[:i] + md + (text[j + 1:] if j >= 0 else "")
+        else:
+            text = text.rstrip("\n") + "\n\n" + md
+        write_atomic(report, text)

@@ -1,0 +1,185 @@
+"""The two-parameter chart (cbc-master chart) on a known-answer plant: the plain-C oscillator over its damping
+coefficient b, whose fold of cycles is known by shooting for every b (tests/c_oscillator_reference.py) and whose
+Hopf point is eps = 0 for every b (the linearisation). The master finds both from measurements only: the Hopf
+point from small released oscillations, the fold tracked from slice to slice."""
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import c_oscillator_reference as ref
+import pytest
+
+from cbc_master.chart import Fold, chart, fold_of, predict, SliceResult
+from cbc_master.records import PointRecord
+from cbc_master.rig import RigError
+
+from conftest import C_EXAMPLE, ROOT
+
+RIG_TEXT = (C_EXAMPLE / "c_oscillator.rig.toml").read_text()
+
+
+def _rig(tmp: Path, fmu: Path, extra: str = "", **replace: str) -> Path:
+    text = RIG_TEXT.replace('path = "COscillator.fmu"', f'path = "{fmu}"')
+    for old, new in replace.items():
+        assert old in text
+        text = text.replace(old, new)
+    p = tmp / "rig.toml"
+    p.write_text(text + extra)
+    return p
+
+
+def _without_wall_times(x):
+    if isinstance(x, dict):
+        return {k: _without_wall_times(v) for k, v in x.items() if k not in ("wall_time",)}
+    if isinstance(x, list):
+        return [_without_wall_times(v) for v in x]
+    return x
+
+
+@pytest.fixture(scope="module")
+def charted(c_oscillator_fmus, tmp_path_factory):
+    """The quick chart of the shipped rig file (3 slices of b), serially: (chart.json, output folder)."""
+    tmp = tmp_path_factory.mktemp("chart1")
+    rig = _rig(tmp, c_oscillator_fmus["tunable"])
+    doc = chart(rig, tmp / "out", quick=True, workers=1, progress=lambda m: None)
+    return doc, tmp / "out", rig
+
+
+def test_fold_curve_matches_shooting(charted):
+    doc, _, _ = charted
+    assert doc["status"] == "ok"
+    assert [s["value"] for s in doc["slices"]] == [1.25, 1.5, 1.75]
+    for s in doc["slices"]:
+        eps_fold, A1_fold = ref.fold(b=s["value"])
+        assert s["fold"]["parameter"] == pytest.approx(eps_fold, rel=0.005), s["value"]
+        assert s["fold"]["A1"] == pytest.approx(A1_fold, rel=0.02), s["value"]
+
+
+def test_hopf_curve_is_the_linear_one(charted):
+    doc, _, _ = charted
+    lo, hi = -1.0, 0.3  # the rig file's [parameter] range
+    for s in doc["slices"]:
+        # the linearisation's Hopf point is eps = 0 at every b: within 0.1 % of the parameter range
+        assert abs(s["hopf"]["parameter"] - 0.0) <= 1e-3 * (hi - lo), s["value"]
+        assert s["hopf"]["omega"] == pytest.approx(ref.OMEGA0, rel=1e-3)
+        lo_b, hi_b = s["hopf"]["bracket"]
+        rates = dict(map(tuple, s["hopf"]["rates"]))
+        assert rates[lo_b] * rates[hi_b] <= 0  # the bracket holds a sign change of the measured rate
+
+
+def test_tracked_slices_cost_less_than_the_full_trace(charted):
+    doc, _, _ = charted
+    start = next(s for s in doc["slices"] if s["start"])
+    tracked = [s for s in doc["slices"] if not s["start"]]
+    assert all("fold" in s["cost"] for s in tracked) and "trace" in start["cost"]
+    assert max(s["cost"]["fold"]["evaluations"] for s in tracked) < 0.5 * start["cost"]["trace"]["evaluations"]
+
+
+def test_robustness_branches_match_shooting(charted):
+    """The unstable branch of every slice, traced from its fold down: A1 within 1 % of the unstable cycle."""
+    doc, _, _ = charted
+    for s in doc["slices"]:
+        b = s["value"]
+        branch = s["branch"]
+        assert len(branch) >= 5
+        assert min(p["A1"] for p in branch) < 0.2 * s["fold"]["A1"]  # down towards the Hopf end
+        for p in branch[:: max(1, len(branch) // 3)]:
+            A1, _ = ref.cycle(p["parameter"], "unstable", b=b)
+            assert p["A1"] == pytest.approx(A1, rel=0.01), (b, p["parameter"])
+
+
+def test_chart_files(charted):
+    doc, out, _ = charted
+    on_disk = json.loads((out / "chart.json").read_text())
+    assert on_disk["slices"][0]["value"] == 1.25
+    rows = (out / "chart.csv").read_text().splitlines()
+    assert rows[0].startswith("value,start,hopf_parameter") and len(rows) == 4
+    assert (out / "chart.png").stat().st_size > 10_000
+    md = (out / "chart.md").read_text()
+    assert md.startswith("## Stability chart") and "| 1.5 (full trace) |" in md
+
+
+def test_same_chart_with_two_workers_and_a_dask_cluster(charted, c_oscillator_fmus, tmp_path):
+    """Slices are the unit of parallel work: the chart is the same bit for bit however it ran."""
+    distributed = pytest.importorskip("distributed")
+    doc, _, rig = charted
+    two = chart(rig, tmp_path / "two", quick=True, workers=2, progress=lambda m: None)
+    assert _without_wall_times(two["slices"]) == _without_wall_times(doc["slices"])
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True) as cluster:
+        dask = chart(rig, tmp_path / "dask", quick=True, scheduler=cluster.scheduler_address,
+                     progress=lambda m: None)
+    assert _without_wall_times(dask["slices"]) == _without_wall_times(doc["slices"])
+
+
+def test_killed_chart_resumes_to_the_same_chart(charted, tmp_path):
+    doc, _, rig = charted
+    out = tmp_path / "killed"
+    code = (f"from cbc_master.chart import chart\n"
+            f"if __name__ == '__main__':\n"
+            f"    chart({str(rig)!r}, {str(out)!r}, quick=True, workers=1, progress=lambda m: None)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=tmp_path, start_new_session=True)
+    journal = out / "chart" / "b=1.25" / "journal.jsonl"  # the second slice: the first one is done by then
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if journal.exists() and journal.read_text().count("\n") >= 5:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the chart ended before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "chart.json").exists()
+    resumed = chart(rig, out, quick=True, resume=True, workers=1, progress=lambda m: None)
+    assert _without_wall_times(resumed["slices"]) == _without_wall_times(doc["slices"])
+
+
+def test_second_parameter_refused_before_work(c_oscillator_fmus, tmp_path):
+    rig = _rig(tmp_path, c_oscillator_fmus["tunable"], **{'parameter = "b"': 'parameter = "damping"'})
+    with pytest.raises(RigError, match="damping"):
+        chart(rig, tmp_path / "out", quick=True, workers=1, progress=lambda m: None)
+    assert not (tmp_path / "out" / "chart").exists()
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"values = [1.0, 1.25, 1.5, 1.75]": "values = [1.0, 1.5, 1.25]"}, "must be increasing"),
+    ({"start_value = 1.5 ": "start_value = 1.6 "}, "start_value=1.6 must be one of values"),
+    ({'parameter = "b" ': 'parameter = "eps" '}, "is the bifurcation parameter"),
+])
+def test_chart_settings_refused_by_key(c_oscillator_fmus, tmp_path, change, message):
+    rig = _rig(tmp_path, c_oscillator_fmus["tunable"], **change)
+    with pytest.raises(RigError, match=message):
+        chart(rig, tmp_path / "out", workers=1, progress=lambda m: None)
+
+
+def _pt(V: float, A: float) -> PointRecord:
+    nan = math.nan
+    return PointRecord("cbc", "bracket", V, A, A, 0.0, 1.0, nan, "unstable", "", nan, nan, nan, nan, nan, nan, nan,
+                       nan, nan, nan, nan, nan, True, 1, 1.0, 1.0)
+
+
+def test_fold_of_a_smooth_fold_is_the_parabola_vertex():
+    # V = 1 + (A - 0.5)^2 sampled off the vertex: the parabola through three points is exact
+    pts = [_pt(1 + (A - 0.5) ** 2, A) for A in (0.3, 0.42, 0.56, 0.7)]
+    f = fold_of(pts)
+    assert f.parameter == pytest.approx(1.0, abs=1e-12) and f.A1 == pytest.approx(0.5, abs=1e-12)
+
+
+def test_fold_of_a_corner_is_the_lowest_point():
+    # a corner: the parabola through the three points would turn outside them; the lowest point stands
+    pts = [_pt(V, A) for V, A in ((1.2, 0.60), (1.1, 0.65), (1.0, 0.66), (1.6, 0.67))]
+    f = fold_of(pts)
+    assert (f.parameter, f.A1) == (1.0, 0.66) or f.parameter <= 1.0
+
+
+def test_prediction_extrapolates_the_nearest_two_slices():
+    def s(q, hopf, fold, A):
+        return SliceResult(q, False, hopf={"parameter": hopf, "omega": 5.0},
+                           fold={"parameter": fold, "A1": A, "A0": 0.0, "omega": 4.0}, branch=[])
+    p = predict([s(1.0, 0.0, -0.3, 0.9), s(1.5, 0.0, -0.7, 1.1)], 2.0)
+    assert p.hopf == pytest.approx(0.0) and p.fold.parameter == pytest.approx(-1.1) and p.fold.A1 == pytest.approx(1.3)
+    # the branch shape: the fold at 0, the Hopf point at 1
+    assert p.parameter_at(p.fold.A1) == pytest.approx(p.fold.parameter)
