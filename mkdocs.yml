@@ -81,10 +81,11 @@ extra:
   api:   # the API pages mkdocs_hooks.py generates: one ::: block per module
     - name: cbc_master
       title: cbc_master (the CBC master)
-      modules: [cbc_master, cbc_master.cli, cbc_master.study, cbc_master.run, cbc_master.rig, cbc_master.rig_file,
-                cbc_master.fmu, cbc_master.control, cbc_master.measure, cbc_master.evaluation, cbc_master.service,
-                cbc_master.correctors, cbc_master.continuation, cbc_master.records, cbc_master.journal,
-                cbc_master.plots, cbc_master.rig_emulator, cbc_master.noise_study]
+      modules: [cbc_master, cbc_master.cli, cbc_master.study, cbc_master.study_common, cbc_master.run,
+                cbc_master.rig, cbc_master.rig_file, cbc_master.fmu, cbc_master.control, cbc_master.measure,
+                cbc_master.evaluation, cbc_master.service, cbc_master.correctors, cbc_master.continuation,
+                cbc_master.records, cbc_master.journal, cbc_master.plots, cbc_master.rig_emulator,
+                cbc_master.noise_study]
     - name: tyre_caster
       title: tyre_caster (the plant)
       modules: [tyre_caster, tyre_caster.parameters, tyre_caster.plant, tyre_caster.simulate, tyre_caster.linear,

@@ -81,9 +81,10 @@ whole one, printed with its 95 % Wilson interval. mutmut orders the mutants it r
 so only a sample run to the end is a uniform sample: the script says so when some were not checked.
 
 Excluded from mutation unless --include-reporting: ``cbc_master/plots.py`` (matplotlib figures, no
-test asserts on a figure) and ``cbc_master/study.py`` and ``cbc_master/noise_study.py`` (the whole-paper
-study and the noisy-rig study, reached only by tests/test_reproduce.py and an end-to-end noise-study
-test, minutes per run). Mutating them adds ~1800 mutants the fast subset cannot kill.
+test asserts on a figure), ``cbc_master/study.py``, ``cbc_master/noise_study.py`` and
+``cbc_master/study_common.py`` (the whole-paper study, the noisy-rig study and the helpers they share,
+reached only by tests/test_reproduce.py and an end-to-end noise-study test, minutes per run).
+Mutating them adds ~1800 mutants the fast subset cannot kill.
 
 The plant (--plant): the same on the plant package ``fmu_src/tyre_caster`` (physics, kernel, linear
 analysis, CLI), on the tests that call it in-process (PLANT_TESTS: physics against closed forms, the
@@ -108,7 +109,7 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-REPORTING = ["cbc_master/plots.py", "cbc_master/study.py", "cbc_master/noise_study.py"]
+REPORTING = ["cbc_master/plots.py", "cbc_master/study.py", "cbc_master/study_common.py", "cbc_master/noise_study.py"]
 
 SLOW = [  # deselected from the files below (seconds each, under mutmut's trampolines tens of seconds)
     "tests/test_cbc_master.py::test_killed_run_resumes_to_the_same_branch",

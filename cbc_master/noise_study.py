@@ -28,10 +28,7 @@ from .rig_file import FMUProblems, UsageProblems
 from .rig_file import parse_rig
 from .run import TraceFailed, run_trace, stderr_progress
 from .service import EvaluationService
-from .study import _interp, _unstable_side, ensure_fmu, separatrices
-
-REPORT_START = "<!-- noise-study: written by cbc-master noise-study -->"
-REPORT_END = "<!-- /noise-study -->"
+from .study_common import ensure_fmu, interp, separatrices, unstable_side, update_report
 
 
 @dataclass
@@ -146,7 +143,7 @@ def noisy_config(cfg: RigConfig, level: float, disturbance_rms: float | None) ->
 
 def _plant_rms_at(reference: list[PointRecord], parameter: float) -> float:
     """Plant torque RMS of the clean unstable orbit at `parameter` (the CBC branch between Hopf end and fold)."""
-    return _interp(_unstable_side(reference), parameter, "plant_rms")
+    return interp(unstable_side(reference), parameter, "plant_rms")
 
 
 def _level_name(level: float) -> str:
@@ -213,9 +210,7 @@ def noise_study(rig_path: str | Path, out: str | Path = "results", reference: st
                                                        for r in results])
     table = _markdown(cfg, doc, rig_path, quick)
     write_atomic(out / "noise_study.md", table)
-    report = out / "report.md"
-    if report.is_file():
-        write_atomic(report, with_noise_section(report.read_text(), table))
+    update_report(out)  # an existing report.md takes the table in as its noise-study section
     progress(f"wrote {out / 'noise_study.png'}, {out / 'noise_study.md'}, {out / 'noise_study.json'}")
     if failed:
         raise TraceFailed("noise study: the trace failed at " + "; ".join(f"level {k:g} ({v})" for k, v in failed.items())
@@ -223,21 +218,12 @@ def noise_study(rig_path: str | Path, out: str | Path = "results", reference: st
     return doc
 
 
-def with_noise_section(report: str, table: str) -> str:
-    """The report with its noise-study section replaced (or appended)."""
-    block = f"{REPORT_START}\n{table}{REPORT_END}\n"
-    if REPORT_START in report and REPORT_END in report:
-        head, rest = report.split(REPORT_START, 1)
-        return head + block + rest.split(REPORT_END, 1)[1].lstrip("\n")
-    return report.rstrip("\n") + "\n\n" + block
-
-
 def _separatrix(noisy: RigConfig, fmu, cfg: RigConfig, pts, where: Path, resume, overwrite, workers) -> list[dict]:
     """The seed's open-loop experiment on the noisy rig: bisect the initial rate between decay and
     reaching the stable cycle (each run sees its own noise)."""
     st = cfg.study
     stable = [p for p in pts if p.branch == "stable-openloop"]
-    cases = [(V, _interp(stable, V, "A1")) for V in st.separatrix_parameters]  # as reproduce does
+    cases = [(V, interp(stable, V, "A1")) for V in st.separatrix_parameters]  # as reproduce does
     cases = [(V, A_s) for V, A_s in cases if math.isfinite(A_s)]
     journal = Journal(where / "separatrix-journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"))
     service = EvaluationService(noisy, fmu, journal, workers=workers)
@@ -253,7 +239,7 @@ def _summary(level: float, noisy: RigConfig, meta: dict, pts: list[PointRecord],
              plant: float, sep: list[dict]) -> dict:
     cbc = [p for p in pts if p.branch == "cbc"]
     covered = [e for e in errs if math.isfinite(e.error_at_parameter)]
-    lowest = min(_unstable_side(pts), key=lambda p: p.A1, default=None)
+    lowest = min(unstable_side(pts), key=lambda p: p.A1, default=None)
     emu = noisy.file.emulator
     labels = {k: sum(p.stability == k for p in cbc) for k in ("unstable", "stable", "undetermined")}
     return {

@@ -5,13 +5,14 @@ Why configuration: the master still knows nothing about the plant. The rig file'
 names the command that builds the FMU, the command that prints the linear critical parameter
 (JSON with the keys ``V_cr`` and ``omega``), the start value bisected in the separatrix test,
 the outputs that bound the sliding regions, and the seed's statements the report compares with.
+
+The helpers it shares with the other studies (noise_study.py, chart.py) are in study_common.py; the
+report keeps their sections (study_common.with_sections).
 """
 from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -26,141 +27,11 @@ from .journal import Journal
 from .plots import draw_branch, orbit_figure, pyplot
 from .records import PointRecord, read_branch, write_branch
 from .rig import RigConfig, RigError
-from .rig_file import FMUProblems, UsageProblems
-from .rig_file import expand_placeholders
+from .rig_file import UsageProblems
 from .run import run_trace, stderr_progress
 from .service import EvaluationService, start_workers
-
-
-def _resolve(cfg: RigConfig, arg: str) -> str:
-    """A command argument or input path of the rig file: placeholders expanded (docs/rig-file.md "Paths"),
-    then a path-like argument made absolute relative to the rig file's folder."""
-    base = Path(cfg.source).parent
-    if arg == "{python}":
-        return sys.executable
-    arg = expand_placeholders(arg, base)
-    if Path(arg).is_absolute():
-        return arg  # (not resolved: {python} may be a venv's symlink)
-    p = base / arg
-    return str(p.resolve()) if (arg.startswith(".") or "/" in arg) and not arg.startswith("-") else arg
-
-
-#: the files of a folder in build_inputs that count as sources
-SOURCE_SUFFIXES = (".py", ".c", ".h")
-
-
-def ensure_fmu(cfg: RigConfig, progress: Callable[[str], None]) -> Path:
-    """Build the FMU with the study's build command when it is missing or older than its sources."""
-    st = cfg.study
-    fmu = Path(cfg.fmu)
-    inputs = [Path(_resolve(cfg, s)) for s in st.build_inputs]
-    newest = max((f.stat().st_mtime for p in inputs
-                  for f in ([p] if p.is_file() else (g for g in p.rglob("*") if g.suffix in SOURCE_SUFFIXES
-                                                     and "__pycache__" not in g.parts))),
-                 default=0.0)
-    if fmu.exists() and fmu.stat().st_mtime >= newest:
-        return fmu
-    cmd = [_resolve(cfg, a) for a in st.build_command]
-    if not cmd:
-        raise FMUProblems([f"FMU {fmu} missing and the rig file's [study] has no build_command"])
-    progress(f"building the FMU: {' '.join(cmd)}")
-    subprocess.run(cmd, check=True, cwd=Path(cfg.source).parent, stdout=subprocess.DEVNULL)
-    return fmu
-
-
-class LinearBoundary:
-    """The rig's critical-parameter command, started at once and read when needed: it runs in its
-    own process beside the trace (only the report and figures use it)."""
-
-    def __init__(self, cfg: RigConfig):
-        self.cmd = [_resolve(cfg, a) for a in cfg.study.critical_command]
-        self._proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self._value: dict | None = None
-
-    def result(self) -> dict:
-        """The command's JSON; a failing command raises CalledProcessError (as subprocess.run(check=True))."""
-        if self._value is None:
-            out, err = self._proc.communicate()
-            if self._proc.returncode:
-                raise subprocess.CalledProcessError(self._proc.returncode, self.cmd, out, err)
-            self._value = json.loads(out)
-        return self._value
-
-    def close(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.kill()
-            self._proc.communicate()
-
-
-def separatrices(service: EvaluationService, cases: list[tuple[float, float]], start_name: str, lo: float,
-                 hi: float, duration: float, bisections: int, unstable: dict[float, float] | None = None) -> list[dict]:
-    """At each (parameter, stable A1) of `cases`, bisect the initial value `start_name` between a run
-    that decays and one that reaches the stable cycle (the seed's experiment, Sect. 4.2).
-
-    Every run is a cold start from its start values, so the bisections of all cases advance
-    together, one batch per round (parallel with workers; journaled, so a resumed study replays).
-    With the unstable cycle's A1 at a parameter (`unstable`, from the CBC branch) a run there ends
-    as soon as two periods lie well inside it (below half its A1) or well outside it (three quarters of
-    the way to the stable one): the outcome is then decided, the rest of the run only confirms it."""
-    gate = (4, 1e-9, 1e-9, duration)  # never 'settled': run the full duration, judge the end
-    unstable = unstable or {}
-
-    def band(p: float, A_s: float) -> tuple[float, float] | None:
-        A_u = unstable.get(p, math.nan)
-        if not (math.isfinite(A_u) and 0 < A_u < A_s):
-            return None
-        return (0.5 * A_u, A_u + 0.75 * (A_s - A_u))
-
-    def grows(pairs: list[tuple[float, float, float]]) -> list[bool]:
-        reqs = [EvalRequest(p, 0.0, 0.0, 1.0, control=False, gate=gate, start_values=((start_name, w),),
-                            decided_outside=band(p, A_s))
-                for p, A_s, w in pairs]
-        return [r.periods > 0 and r.A1 > 0.5 * A_s for (_, A_s, _), r in zip(pairs, service.evaluate(reqs))]
-
-    ends = grows([(p, A_s, w) for p, A_s in cases for w in (lo, hi)])
-    state = [{"parameter": p, "lo": lo, "hi": hi, "bracketed": not g_lo and g_hi}
-             for (p, _), g_lo, g_hi in zip(cases, ends[0::2], ends[1::2])]
-    live = [(st, A_s) for st, (_, A_s) in zip(state, cases) if st["bracketed"]]
-    for _ in range(bisections):
-        mids = [0.5 * (st["lo"] + st["hi"]) for st, _ in live]
-        for (st, _), mid, g in zip(live, mids, grows([(st["parameter"], A_s, m) for (st, A_s), m in zip(live, mids)])):
-            st["hi" if g else "lo"] = mid
-    return state
-
-
-def extrapolate_to_zero_amplitude(A: list[float], V: list[float]) -> tuple[float, float]:
-    """Parameter at zero amplitude from the lowest branch points: (sqrt model, quadratic in A).
-
-    Why sqrt(A): at small amplitude the rear sliding region grows like sqrt(A), so the nonlinear
-    part of the tyre force is of order A^(3/2), and the amplitude equation lambda(V) A ~ c A^(3/2)
-    gives A ~ (V_cr - V)^2, i.e. V = V_cr + c1 sqrt(A) + c2 A. The quadratic is shown for contrast.
-    """
-    if len(A) < 3:
-        return math.nan, math.nan
-    a, v = np.asarray(A), np.asarray(V)
-    sqrt_model = np.linalg.lstsq(np.column_stack([np.ones_like(a), np.sqrt(a), a]), v, rcond=None)[0][0]
-    return float(sqrt_model), float(np.polyval(np.polyfit(a, v, 2), 0.0))
-
-
-def branch_order(points: list[PointRecord]) -> list[PointRecord]:
-    """CBC points in order along the traced branch, from the Hopf end."""
-    return sorted((p for p in points if p.branch == "cbc"), key=lambda p: p.seq)
-
-
-def _unstable_side(points: list[PointRecord]) -> list[PointRecord]:
-    """CBC points between the Hopf end and the fold (smallest parameter along the branch)."""
-    cbc = branch_order(points)
-    if not cbc:
-        return []
-    return cbc[: int(np.argmin([p.parameter for p in cbc])) + 1]
-
-
-def _interp(points: list[PointRecord], parameter: float, attr: str) -> float:
-    pts = sorted(points, key=lambda p: p.parameter)
-    xs = [p.parameter for p in pts]
-    if not xs or not xs[0] <= parameter <= xs[-1]:
-        return math.nan
-    return float(np.interp(parameter, xs, [getattr(p, attr) for p in pts]))
+from .study_common import (LinearBoundary, branch_order, ensure_fmu, extrapolate_to_zero_amplitude, git_commit,
+                           interp, separatrices, unstable_side, with_sections)
 
 
 def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume: bool = False, workers: int = 2,
@@ -194,8 +65,8 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     journal = Journal(out / "study-journal.jsonl", "resume" if resume else ("overwrite" if overwrite else "new"))
     service = EvaluationService(cfg, fmu, journal, workers=workers)
     stable = [p for p in points if p.branch == "stable-openloop"]
-    unstable = _unstable_side(points)
-    cases = [(V, _interp(stable, V, "A1")) for V in st.separatrix_parameters]
+    unstable = unstable_side(points)
+    cases = [(V, interp(stable, V, "A1")) for V in st.separatrix_parameters]
     cases = [(V, A_s) for V, A_s in cases if math.isfinite(A_s)]
     K = make_corrector(cfg.continuation.corrector, cfg.continuation).harmonics  # hold as the trace did
     wanted = []
@@ -232,15 +103,15 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     lo, hi = st.separatrix_range
     try:
         sep = separatrices(service, cases, st.separatrix_start, lo, hi, st.separatrix_time,
-                           st.separatrix_bisections, unstable={V: _interp(unstable, V, "A1") for V, _ in cases})
+                           st.separatrix_bisections, unstable={V: interp(unstable, V, "A1") for V, _ in cases})
         orbits = drawn.result() if beside is not None else orbit_runs()
     finally:
         if beside is not None:
             beside.shutdown(wait=True)
     for r in sep:
         V = r["parameter"]
-        r["cbc_A1"] = _interp(unstable, V, "A1")
-        r["cbc_rate_amplitude"] = _interp(unstable, V, "A1") * _interp(unstable, V, "omega")
+        r["cbc_A1"] = interp(unstable, V, "A1")
+        r["cbc_rate_amplitude"] = interp(unstable, V, "A1") * interp(unstable, V, "omega")
         progress(f"separatrix at {cfg.parameter}={V}: initial {st.separatrix_start} in "
                  f"[{r['lo']:.4g}, {r['hi']:.4g}], CBC orbit rate amplitude {r['cbc_rate_amplitude']:.4g}")
     service.close()
@@ -297,25 +168,11 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
         "wall_time": time.perf_counter() - t_start, "quick": quick, "corrector": meta["corrector"],
     }
     (out / "numbers.json").write_text(json.dumps(numbers, indent=1, default=float, allow_nan=True))
-    report = _report(cfg, numbers, points, scale, unit, rig_path, quick, _git_commit(out))
-    if (out / "noise_study.md").is_file():  # the noise study's table (cbc-master noise-study) stays in the report
-        from .noise_study import with_noise_section
-
-        report = with_noise_section(report, (out / "noise_study.md").read_text())
+    report = _report(cfg, numbers, points, scale, unit, rig_path, quick, git_commit(out))
+    report = with_sections(report, out)  # the other studies' sections kept in out (noise_study.md, chart.md)
     (out / "report.md").write_text(report)
     progress(f"study written to {out} in {numbers['wall_time']:.0f} s")
     return numbers
-
-
-def _git_commit(out: Path) -> str:
-    """HEAD, flagged when tracked files other than the output folder differ from it."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                f":(exclude){out.resolve()}"], capture_output=True, text=True).stdout.strip()
-        return head + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown (not a git checkout)"
 
 
 def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, unit: str, rig_path, quick,

@@ -246,7 +246,7 @@ def test_separatrix_runs_end_once_decided_with_the_same_outcome(hopf_fmu, tmp_pa
     """The seed's separatrix bisection, with runs ended as soon as two periods lie well inside or well
     outside the unstable cycle, brackets the critical initial rate exactly as full-length runs do, for
     less simulated time; and the bracket holds the unstable cycle's rate amplitude (shooting reference)."""
-    from cbc_master.study import separatrices
+    from cbc_master.study_common import separatrices
 
     cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
     mu = -0.5

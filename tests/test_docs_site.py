@@ -52,7 +52,7 @@ def test_site_has_the_readme_front_page_figures_and_api(site):
     assert 'href="index.html"' in (site / "model.html").read_text()  # ../README.md -> the front page
     api = (site / "api" / "cbc_master.html").read_text()
     for name in ("cbc_master.rig_file.reference_markdown", "cbc_master.rig_file.expand_placeholders",
-                 "cbc_master.study.ensure_fmu"):
+                 "cbc_master.study_common.ensure_fmu"):
         assert f'id="{name}"' in api, name
     assert 'id="tyre_caster.plant.TyreCasterPlant"' in (site / "api" / "tyre_caster.html").read_text()
     assert 'id="shimmy_fmu.builder.compile_shim"' in (site / "api" / "shimmy_fmu.html").read_text()

@@ -92,11 +92,11 @@ def test_the_tyre_rig_builds_into_the_checkouts_build_folder():
     cfg = RigConfig.from_toml(ROOT / "fmu_src" / "tyre_caster.rig.toml")
     assert Path(cfg.fmu) == ROOT / "build" / "TyreCaster.fmu"
     assert build_folder(ROOT / "fmu_src") == ROOT / "build" == build_folder(ROOT)
-    from cbc_master.study import _resolve
+    from cbc_master.study_common import resolve_argument
 
-    cmd = [_resolve(cfg, a) for a in cfg.study.build_command]
+    cmd = [resolve_argument(cfg, a) for a in cfg.study.build_command]
     assert cmd[1:4] == ["-m", "shimmy_fmu", "build-fmu"] and Path(cmd[-1]) == ROOT / "build"
-    inputs = {Path(_resolve(cfg, a)) for a in cfg.study.build_inputs}
+    inputs = {Path(resolve_argument(cfg, a)) for a in cfg.study.build_inputs}
     assert inputs == {ROOT / "fmu_src" / "tyre_caster", ROOT / "fmu_src"}  # the editable install's folders
 
 
