@@ -219,6 +219,42 @@ def test_cli_critical_speed_is_the_linear_analysis(capsys):
     assert "no loss of stability in [0.2, 0.5] m/s" in capsys.readouterr().err
 
 
+def test_cli_critical_speed_set_overrides_a_parameter(capsys):
+    """`critical-speed --set l=0.06` is the linear analysis of TyreParameters(l=0.06); repeatable."""
+    from tyre_caster.cli import SETTABLE, main
+    from tyre_caster.linear import critical_speeds
+
+    assert main(["critical-speed", "--json", "--set", "l=0.06"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    first = next(c for c in critical_speeds(TyreParameters(l=0.06)) if c.loses_stability)
+    assert doc["V_cr"] == pytest.approx(first.V_cr, rel=1e-12) and doc["omega"] == pytest.approx(first.omega, rel=1e-12)
+    assert doc["set"] == {"l": 0.06} and abs(doc["V_cr"] - critical_speed(P).V_cr) > 0.1  # it did change
+    assert main(["critical-speed", "--set", "l=0.06", "--set", "b_t=1.0"]) == 0
+    text = capsys.readouterr().out
+    assert "parameters set: l=0.06, b_t=1.0" in text
+    assert f"{next(c for c in critical_speeds(TyreParameters(l=0.06, b_t=1.0)) if c.loses_stability).V_cr:.6f}" in text
+    assert set(SETTABLE) == {"a", "l", "J_A", "k", "b", "sigma", "F_z", "mu_0", "mu", "b_t"}
+
+
+@pytest.mark.parametrize("item, needles", [
+    ("ll=0.06", ["--set ll", "unknown parameter", "known: a, l, J_A"]),   # unknown: the known ones listed
+    ("l=abc", ["--set l='abc'", "must be a number"]),
+    ("l", ["--set 'l'", "NAME=VALUE"]),
+    ("a=-0.01", ["parameter a=-0.01", "must be > 0"]),                   # range: TyreParameters' own check
+    ("sigma=nan", ["parameter sigma=nan", "finite"]),
+    ("mu=2", ["mu_0=1.5", "must be >= mu=2.0"]),
+    ("V=2", ["--set V", "--V-min"])])
+def test_cli_critical_speed_set_refuses_bad_input_before_any_work(item, needles, capsys, monkeypatch):
+    import tyre_caster.cli as cli
+
+    monkeypatch.setattr(cli, "critical_speeds", lambda *a, **k: pytest.fail("work started before the check"))
+    assert cli.main(["critical-speed", "--set", item]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and all(n in err for n in needles), err
+    assert cli.main(["critical-speed", "--set", "l=0.06", "--set", "l=0.07"]) == 2
+    assert "--set l: given twice" in capsys.readouterr().err
+
+
 def test_cli_simulate_writes_the_run_and_reports_its_last_period(tmp_path, capsys):
     """The initial angle reaches the plant as a number, the CSV holds the run, and the summary's
     frequency is the last period's omega / 2 pi."""

@@ -6,6 +6,7 @@ import json
 import math
 import os
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -27,10 +28,37 @@ def _bounded(name: str, value: float, lo: float, hi: float, lo_open: bool = True
         raise ParameterError(f"option {name}={value!r} out of range: {'(' if lo_open else '['}{lo:g}, {hi:g}]")
 
 
+#: The parameters ``--set`` may change: every float field of TyreParameters except the towing speed,
+#: which critical-speed scans (--V-min, --V-max).
+SETTABLE: tuple[str, ...] = tuple(f.name for f in fields(TyreParameters) if f.type == "float" and f.name != "V")
+
+
+def _overrides(items: list[str]) -> dict[str, float]:
+    """``--set NAME=VALUE`` options as {name: value}: known names, numbers, each name once (ranges: TyreParameters)."""
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise ParameterError(f"option --set {item!r}: expected NAME=VALUE, NAME one of {', '.join(SETTABLE)}")
+        if name == "V":
+            raise ParameterError("option --set V: the towing speed is what critical-speed scans; use --V-min/--V-max")
+        if name not in SETTABLE:
+            raise ParameterError(f"option --set {name}: unknown parameter; known: {', '.join(SETTABLE)}")
+        if name in out:
+            raise ParameterError(f"option --set {name}: given twice")
+        try:
+            out[name] = float(text)
+        except ValueError:
+            raise ParameterError(f"option --set {name}={text!r}: the value must be a number") from None
+    return out
+
+
 def _critical(args: argparse.Namespace) -> int:
     _bounded("--V-min", args.V_min, 0.0, MAX_SPEED)
     _bounded("--V-max", args.V_max, args.V_min, MAX_SPEED)
-    p = _params(args)
+    overrides = _overrides(args.set)
+    p = _params(args, **overrides)  # TyreParameters checks each value's range, naming the parameter
     crossings = critical_speeds(p, V_min=args.V_min, V_max=args.V_max)
     first = next((c for c in crossings if c.loses_stability), None)
     if first is None:
@@ -38,11 +66,13 @@ def _critical(args: argparse.Namespace) -> int:
         return 1
     if args.json:
         doc = {"V_cr": first.V_cr, "omega": first.omega, "damping_option": p.damping,
-               "frequency_Hz": first.omega / (2 * np.pi),
+               "frequency_Hz": first.omega / (2 * np.pi), "set": overrides,
                "boundaries": [c.as_dict() for c in crossings]}
         print(json.dumps(doc, indent=2, default=float))
     else:
         print(f"damping option: {p.damping}")
+        if overrides:
+            print("parameters set: " + ", ".join(f"{k}={v!r}" for k, v in overrides.items()))
         for c in crossings:
             kind = "loses" if c.loses_stability else "regains"
             print(f"V = {c.V_cr:.6f} m/s  omega = {c.omega:.6f} rad/s ({c.omega / 2 / np.pi:.4f} Hz): "
@@ -96,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--json", action="store_true")
     c.add_argument("--V-min", type=float, default=0.2)
     c.add_argument("--V-max", type=float, default=12.0)
+    c.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a plant parameter (repeatable), e.g. --set l=0.06; NAME one of "
+                        + ", ".join(SETTABLE))
     s = sub.add_parser("simulate", help="open-loop run from an initial yaw angle/rate (zero history)")
     s.add_argument("--V", type=float, required=True, help="towing speed [m/s]")
     s.add_argument("--psi0", type=float, default=0.0, help="initial yaw angle [rad]")
