@@ -9,14 +9,18 @@ CHART_JSON (default results/chart.json) is the chart's result file:
 For every slice: the linear critical speed of ``TyreParameters(**{second_parameter: value})``
 (tyre_caster.linear.critical_speeds, first loss of stability) against the chart's Hopf point
 (relative difference, criterion ``--hopf-tol``, default 0.1 %). For three slices (the start slice and
-the two ends of the value range; ``--fold-slices`` to choose): the open-loop fold by
-tyre_caster.fold.fold_bracket, bisected between 1.04x and 0.97x of the chart's fold with a bracket of
-``--bracket-tol`` (default 5e-4) of V, against the chart's fold (relative difference to the bracket's
-midpoint, criterion ``--fold-tol``, default 0.3 %). A slice whose hopf or fold is null fails its row.
+the two ends of the value range; ``--fold-slices`` to choose): the open-loop fold by fold_bracket's
+trials (tyre_caster.fold: continuation downwards in V from the settled cycle at 1.04x the chart's fold,
+40 s per trial), stepped down in 0.5 % steps to the first speed where the cycle is gone (not below
+0.97x) and then bisected to ``--bracket-tol`` (default 5e-4) of V, against the chart's fold (relative
+difference to the bracket's midpoint, criterion ``--fold-tol``, default 0.3 %). Why a staircase and
+not fold_bracket's own first jump to the middle of the bracket: see ``_bracket``. A slice whose hopf
+or fold is null fails its row.
 Prints a markdown table with PASS/FAIL per row; exit status 1 if any check fails, 2 on a bad file or option.
 
-Cost: one fold bracket at l = 0.075 takes about 30 s (9 open-loop runs of 40 s simulated; Intel Xeon @
-2.60GHz); the linear checks take about 0.2 s per slice. ``--no-fold``: the linear checks only.
+Cost (Intel Xeon @ 2.60GHz, compiled kernel cached): fold_bracket at l = 0.075 with 1.04x/0.97x takes
+5-7 s (9 runs of 40 s simulated; 29 s in a process that first compiles the kernel); this staircase
+takes about 14 runs; the linear checks take about 0.2 s per slice. ``--no-fold``: the linear checks only.
 """
 from __future__ import annotations
 
@@ -30,7 +34,8 @@ from multiprocessing import Pool
 from pathlib import Path
 
 HOPF_TOL, FOLD_TOL, BRACKET_TOL = 1e-3, 3e-3, 5e-4
-ALIVE, GONE = 1.04, 0.97  # fold_bracket's V_alive, V_gone as multiples of the chart's fold
+ALIVE, GONE = 1.04, 0.97  # the open-loop fold is looked for between these multiples of the chart's fold
+STAIR = 0.005             # staircase step from ALIVE downwards, relative to V (see _bracket)
 
 
 class ChartError(ValueError):
@@ -100,19 +105,47 @@ def fold_slices(doc: dict, chosen: list[float] | None) -> list[dict]:
 
 
 def _bracket(job: tuple[str, float, float, float]) -> dict:
-    from tyre_caster import TyreParameters
-    from tyre_caster.fold import fold_bracket
+    """The open-loop fold between 1.04x and 0.97x of the chart's fold, bracketed to rel_tol of V.
 
-    from tyre_caster import ParameterError, PlantError
+    fold_bracket's trials and criterion (continuation downwards in V from the settled cycle, T = 40 s
+    per trial, alive while A1 > half the A1 at the top), but reached by a staircase of 0.5 % steps
+    before bisecting: fold_bracket's first bisection step jumps from V_alive to the middle of the
+    bracket, and a jump of 3.5 % of V that lands within about 0.5 % above the fold throws the plant out
+    of the stable cycle's basin (measured at l = 0.075: fold_bracket(V_alive=1.2091, V_gone=1.1277)
+    gives [1.16841, 1.16873], from V_alive=1.2153, V_gone=1.1335 it gives [1.15974, 1.16006]; the
+    CBC fold is 1.16258). After the staircase every jump is at most 0.5 % and halves from there.
+    """
+    from tyre_caster import ParameterError, PlantError, TyreParameters
+    from tyre_caster.fold import run_cycle, stable_cycle
 
     name, value, V_fold, rel_tol = job
-    t0 = time.perf_counter()
+    t0, T = time.perf_counter(), 40.0
+    params = TyreParameters(**{name: value})
     try:
-        fb = fold_bracket(TyreParameters(**{name: value}), V_alive=ALIVE * V_fold, V_gone=GONE * V_fold,
-                          tol=rel_tol * V_fold)
-    except (ParameterError, PlantError) as e:  # e.g. the cycle survives at 0.97x the chart's fold
+        top = stable_cycle(params, ALIVE * V_fold)
+        A_ref, state, hi, runs = top.amplitude, top.state, ALIVE * V_fold, 1
+        V, lo = hi, None
+        while lo is None:
+            V -= STAIR * V_fold
+            if V < GONE * V_fold:
+                return {"error": f"the cycle survives at {GONE:g}x the chart's fold (V = {V + STAIR * V_fold:.5f})"}
+            c = run_cycle(params, V, state, T, 1.5)
+            runs += 1
+            if c.amplitude > 0.5 * A_ref:
+                hi, state = V, c.state
+            else:
+                lo = V
+        while hi - lo > rel_tol * V_fold * (1 + 1e-9):
+            mid = 0.5 * (hi + lo)
+            c = run_cycle(params, mid, state, T, 1.5)
+            runs += 1
+            if c.amplitude > 0.5 * A_ref:
+                hi, state = mid, c.state
+            else:
+                lo = mid
+    except (ParameterError, PlantError) as e:
         return {"error": str(e)}
-    return {"alive": fb.alive, "gone": fb.gone, "runs": fb.runs, "wall": time.perf_counter() - t0}
+    return {"alive": hi, "gone": lo, "runs": runs, "wall": time.perf_counter() - t0}
 
 
 def check(doc: dict, *, fold: bool = True, chosen: list[float] | None = None, hopf_tol: float = HOPF_TOL,
