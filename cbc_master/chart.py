@@ -43,11 +43,12 @@ from .rig import RigConfig, RigError
 from .rig_file import UsageProblems, expand_placeholders, parse_rig
 from .run import TraceFailed, fmu_fingerprint, run_trace, stderr_progress
 from .service import Cost, EvaluationService, start_workers
+from .study_common import branch_order, ensure_fmu, extrapolate_to_zero_amplitude, update_report
 
 Progress = Callable[[str], None]
 
 
-class ChartFailed(RuntimeError):
+class ChartFailed(TraceFailed):
     """Some slices of the chart could not be made: the chart is written (status ``partial``) with the
     reason of each failed slice, and the command fails (a partial chart is never a success)."""
 
@@ -196,6 +197,12 @@ class Prediction:
     hopf_omega: float
     fold: Fold
     profile: tuple[tuple[float, ...], tuple[float, ...]]
+    slices: int = 2               # how many slices it was extrapolated from (1: constant, a rough guess)
+
+    def amplitude_at(self, y: float) -> float:
+        """The amplitude where the predicted branch is the fraction y of the way from the fold to the Hopf point."""
+        xs, ys = self.profile
+        return float(np.interp(y, ys[::-1], xs[::-1])) * self.fold.A1
 
     def parameter_at(self, A1: float) -> float:
         """The parameter the predicted branch has at amplitude A1 below the fold."""
@@ -206,7 +213,7 @@ class Prediction:
         """The prediction with the Hopf point measured at last: the fold keeps its predicted distance from it."""
         f = self.fold
         fold = Fold(hopf - (self.hopf - f.parameter), f.A1, f.A0, f.omega * omega / self.hopf_omega, f.method)
-        return Prediction(hopf, omega, fold, self.profile)
+        return Prediction(hopf, omega, fold, self.profile, self.slices)
 
 
 @dataclass
@@ -278,17 +285,22 @@ def predict(done: list[SliceResult], value: float) -> Prediction | None:
             if b["A1"] < Af and math.isfinite(b["parameter"]) and Vh != Vf}
     prof |= {(0.0, 1.0), (1.0, 0.0)}
     xs, ys = zip(*sorted(prof))
-    return Prediction(hopf, w_h, fold, (xs, ys))
+    return Prediction(hopf, w_h, fold, (xs, ys), len(good))
 
 
 def track_fold(service: EvaluationService, pred: Prediction, offsets: list[float], max_points: int,
                corrector: Corrector, progress: Progress) -> tuple[list[PointRecord], str]:
     """A slice's fold from its prediction: CBC points at fixed target amplitudes below the predicted fold
     amplitude (by `offsets`, furthest first; the parameter where the predicted branch has them), then a
-    pseudo-arclength trace from them through the fold, ended at the first point past it: up the
-    amplitude when the points lie on the unstable side (the parameter moves towards the fold as the
-    amplitude grows), down when the fold lies below them (they are on the other side, past it).
-    Returns the points along the branch and "" or why the fold was not passed."""
+    pseudo-arclength trace from them up through the fold, ended at the first point past it. The first
+    point solves for the amplitude at the predicted parameter (its held orbits share the parameter, so its
+    stability certificate needs no branch slope); the next ones for the parameter at their amplitude.
+
+    Why the points must be certified not stable: at a fixed amplitude near a fold the stable branch has an
+    orbit too (at the tyre's corner both branches leave the fold on the same side); a point the certificate
+    calls stable lies past the fold, so the fold lies lower in amplitude, and the target moves down
+    (halfway to the highest point found on the unstable side, or a step further down). Returns the points
+    along the branch and "" or why the fold was not passed."""
     cfg = service.cfg
     c = cfg.continuation
     K = corrector.harmonics
@@ -296,44 +308,77 @@ def track_fold(service: EvaluationService, pred: Prediction, offsets: list[float
     f = pred.fold
     points: list[PointRecord] = []
     targets = [f.A1 * (1.0 - off) for off in sorted(offsets, reverse=True)]
-    step = f.A1 * max(offsets)
+    step = 0.5 * f.A1 * max(offsets)
     misses = 0
-    while targets and len(points) < len(offsets) + 3:
+    while targets:
         A_t = targets.pop(0)
         V_t = pred.parameter_at(A_t)
         if points:  # from the point before it, as the predicted branch moves between the two amplitudes
             V_t += points[-1].parameter - pred.parameter_at(points[-1].A1_target)
         V_t = float(np.clip(V_t, lo, hi))
         anchor = Anchor(V_t, A_t, f.A0, f.omega, c.anchor_time, K)
-        prob = Problem("parameter", V_t, A_t, c.dV, f.A0, f.omega, anchor, (lo, hi), K,
-                       release=c.certificate_periods)
+        if points:  # the parameter at the target amplitude, the branch's slope from the point(s) before
+            prob = Problem("parameter", V_t, A_t, c.dV, f.A0, f.omega, anchor, (lo, hi), K,
+                           release=c.certificate_periods)
+        else:  # the first: the amplitude at the parameter, so that its held orbits share it and certify it
+            prob = Problem("amplitude", V_t, A_t, c.A1_step, f.A0, f.omega, anchor, (c.A1_min, 2.0 * f.A1), K,
+                           offset=max(c.certificate_delta * A_t, c.certificate_delta_min),
+                           release=c.certificate_periods)
         pt = solve_point(service, prob, corrector, points, "fold tracking, ")
-        if pt is None:
-            # no orbit at this amplitude: the fold lies below it. Halfway to the last point found, or, with
-            # none found yet, a step further down (a few times at most)
+        if pt is None or pt.stability == "stable":
             misses += 1
             if misses > 4:
                 break
-            progress(f"fold tracking: no orbit at A1_target={A_t:.4g} near {cfg.parameter}={V_t:.5g}: the fold lies lower")
-            targets.insert(0, 0.5 * (A_t + points[-1].A1_target) if points else A_t - step)
+            seen = "no orbit" if pt is None else f"a stable orbit ({cfg.parameter}={pt.parameter:.5g})"
+            progress(f"fold tracking: {seen} at A1_target={A_t:.4g}: the fold lies lower")
+            below = [p.A1_target for p in points if p.A1_target < A_t]
+            targets = [0.5 * (A_t + max(below)) if below else A_t - step] + [t for t in targets if t < A_t]
             continue
         progress(f"fold tracking: {cfg.parameter}={pt.parameter:.5g} A1={pt.A1:.5g} ({pt.evaluations} evaluations)")
         points.append(pt)
         points.sort(key=lambda p: p.A1_target)
         if not targets and len(points) < 2:
-            targets.append(A_t - step)
+            targets.append(points[0].A1_target - step)
     if len(points) < 2:
-        return points, (f"fewer than two CBC points near the predicted fold ({cfg.parameter}={f.parameter:.5g}, "
-                        f"A1={f.A1:.4g}) to trace through it from")
-    a, b = points[-2], points[-1]
-    towards_hopf = (pred.hopf - f.parameter) * (b.parameter - a.parameter) > 0  # moving away from the fold
-    if towards_hopf:  # past the fold already (on its far side): the fold lies below, trace down through it
-        progress("fold tracking: the points lie past the fold; tracing down through it")
-        points.reverse()
-    A1_max = max(c.A1_max or 0.0, 1.5 * f.A1)
-    new, why = trace(service, points, -1 if towards_hopf else +1, c.A1_step, c.A1_min, A1_max, c.dV,
-                     c.anchor_time, corrector, max_points=max_points, progress=progress, arclength=c.arclength,
-                     parameter_window=(lo, hi), points_after_fold=0)
+        return points, (f"fewer than two CBC points on the unstable side near the predicted fold "
+                        f"({cfg.parameter}={f.parameter:.5g}, A1={f.A1:.4g}) to trace through it from")
+    return _through_fold(service, points, pred, max_points, corrector, progress)
+
+
+def track_fold_from_middle(service: EvaluationService, pred: Prediction, max_points: int, corrector: Corrector,
+                           progress: Progress) -> tuple[list[PointRecord], str]:
+    """A slice's fold when its prediction is rough (one slice before it, or no orbit near the predicted
+    fold): one CBC point halfway between the predicted fold and the Hopf point measured (an unstable orbit
+    is there unless the prediction is off by half the bistable range), the amplitude solved at that
+    parameter; then the trace from it up through the fold. Costs more points than starting next to the
+    fold, none wasted where the branch below is traced too (the robustness map starts from them)."""
+    cfg = service.cfg
+    c = cfg.continuation
+    K = corrector.harmonics
+    lo, hi = cfg.parameter_range
+    f = pred.fold
+    V_t = float(np.clip(0.5 * (f.parameter + pred.hopf), lo, hi))
+    A_t = pred.amplitude_at(0.5)
+    anchor = Anchor(V_t, A_t, f.A0, f.omega, c.anchor_time, K)
+    prob = Problem("amplitude", V_t, A_t, c.A1_step, f.A0, f.omega, anchor, (c.A1_min, 2.0 * f.A1), K,
+                   offset=max(c.certificate_delta * A_t, c.certificate_delta_min), release=c.certificate_periods)
+    pt = solve_point(service, prob, corrector, [], "fold tracking, ")
+    if pt is None:
+        return [], f"no unstable orbit at {cfg.parameter}={V_t:.5g}, halfway between the predicted fold and the Hopf point"
+    progress(f"fold tracking: {cfg.parameter}={pt.parameter:.5g} A1={pt.A1:.5g} ({pt.evaluations} evaluations), "
+             "halfway to the Hopf point")
+    return _through_fold(service, [pt], pred, max_points, corrector, progress)
+
+
+def _through_fold(service: EvaluationService, points: list[PointRecord], pred: Prediction, max_points: int,
+                  corrector: Corrector, progress: Progress) -> tuple[list[PointRecord], str]:
+    """The short pseudo-arclength trace from `points` (increasing amplitude) up through the fold."""
+    c = service.cfg.continuation
+    lo, hi = service.cfg.parameter_range
+    A1_max = max(c.A1_max or 0.0, 1.5 * pred.fold.A1)
+    new, why = trace(service, points, +1, c.A1_step, c.A1_min, A1_max, c.dV, c.anchor_time, corrector,
+                     max_points=max_points, progress=progress, arclength=c.arclength, parameter_window=(lo, hi),
+                     points_after_fold=0)
     points += new
     return points, ("" if why.startswith("0 points past the fold") else f"the short trace did not pass a fold: {why}")
 
@@ -405,8 +450,6 @@ def _hopf_stage(run: ChartRun, service: EvaluationService, res: SliceResult, gue
 def start_slice(run: ChartRun, value: float) -> SliceResult:
     """The first slice: the whole trace of the rig file's settings there (as ``trace``), its fold from the
     branch, then its Hopf point searched around the branch's own approach to zero amplitude."""
-    from .study import branch_order, extrapolate_to_zero_amplitude
-
     name = run.settings.parameter
     where = run.folder / _slice_name(name, value)
     say = lambda m: run.progress(f"[{name}={value:g}] {m}")  # noqa: E731
@@ -465,7 +508,14 @@ def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> Sli
         pred = pred.moved_to(res.hopf["parameter"], res.hopf["omega"])  # from the Hopf point measured now
         say(f"predicted fold {run.cfg.parameter}={pred.fold.parameter:.5g} A1={pred.fold.A1:.5g}")
         t0, c0 = time.perf_counter(), service.cost.copy()
-        points, why = track_fold(service, pred, run.settings.fold_offsets, run.settings.fold_points, corrector, say)
+        max_points = run.settings.fold_points
+        if pred.slices >= 2:
+            points, why = track_fold(service, pred, run.settings.fold_offsets, max_points, corrector, say)
+        else:
+            points, why = [], "predicted from one slice"
+        if why:  # a rough prediction: from the middle of the bistable range instead
+            say(f"fold tracking from the middle of the bistable range ({why})")
+            points, why = track_fold_from_middle(service, pred, scfg.continuation.max_points, corrector, say)
         res.cost["fold"] = _stage(service.cost - c0, time.perf_counter() - t0)
         res.fold_points = [_point_row(p) for p in points]
         fold = fold_of(points) if not why else None
@@ -491,12 +541,21 @@ def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> Sli
     return res
 
 
+def slice_finished(run: ChartRun, res: SliceResult) -> None:
+    """The log line that ends a slice (the live display counts slices by it)."""
+    name, P = run.settings.parameter, run.cfg.parameter
+    what = (f"Hopf {P}={res.hopf['parameter']:.6g}, fold {P}={res.fold['parameter']:.6g} A1={res.fold['A1']:.4g}, "
+            f"{len(res.branch)} branch points" if res.ok else f"failed: {res.error}")
+    run.progress(f"slice {name}={res.value:g} finished: {what}")
+
+
 def run_chain(run: ChartRun, first: SliceResult, values: list[float]) -> list[SliceResult]:
     """Slices one after the other away from the first one; each predicted from the ones before it."""
     done = [first]
     out = []
     for v in values:
         res = tracked_slice(run, v, done)
+        slice_finished(run, res)
         out.append(res)
         if res.ok:
             done.append(res)
@@ -533,8 +592,6 @@ def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False
     """Make the chart of the rig file's ``[chart]`` section into ``out`` (chart.json, chart.csv, chart.png,
     chart.md; the slices' journals and branches in ``out/chart/``). Raises ChartFailed (after writing the
     chart, status ``partial``) when a slice failed."""
-    from .study import ensure_fmu
-
     t_start = time.perf_counter()
     cfg = RigConfig.from_toml(rig_path)
     ch = cfg.file.chart
@@ -577,6 +634,7 @@ def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False
     progress(f"chart: {len(values)} slices of {ch.parameter} in [{values[0]:g}, {values[-1]:g}], first at "
              f"{ch.start_value:g}")
     first = start_slice(run, ch.start_value)
+    slice_finished(run, first)
     below = sorted((v for v in values if v < ch.start_value), reverse=True)
     above = sorted(v for v in values if v > ch.start_value)
     if workers > 1 or scheduler:
@@ -733,14 +791,4 @@ def write_chart(out: Path, cfg: RigConfig, doc: dict) -> None:
     md = chart_markdown(doc, scale, unit)
     write_atomic(out / "chart.md", md)
     chart_figure(doc, out / "chart.png", scale, unit)
-    report = out / "report.md"
-    if report.is_file():
-        text = report.read_text()
-        head = md.splitlines()[0]
-        if head in text:
-            i = text.index(head)
-            j = text.find("\n## ", i + len(head))
-            text = text[:i] + md + (text[j + 1:] if j >= 0 else "")
-        else:
-            text = text.rstrip("\n") + "\n\n" + md
-        write_atomic(report, text)
+    update_report(out)  # the chart section of an existing report.md (reproduce's) replaced by this one

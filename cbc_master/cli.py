@@ -149,6 +149,31 @@ def _noise_study(args) -> int:
     return 0
 
 
+def _chart(args) -> int:
+    from .chart import chart
+
+    with _display(args, "chart", total=_chart_slices(args), unit="slices", unit_done=_slice_done) as live:
+        doc = chart(args.rig, args.out, quick=args.quick, resume=args.resume, overwrite=args.overwrite,
+                    workers=args.workers, scheduler=args.scheduler, progress=live.log)
+    print(f"chart done in {doc['wall_time']:.0f} s: {len(doc['slices'])} slices; {args.out}/chart.png, "
+          f"{args.out}/chart.json")
+    return 0
+
+
+def _chart_slices(args) -> int | None:
+    """How many slices chart will make (for the time left), or None when the rig file does not say."""
+    try:
+        ch = RigConfig.from_toml(args.rig).file.chart
+    except Exception:
+        return None
+    return None if ch is None else len(ch.quick_values or ch.values) if args.quick else len(ch.values)
+
+
+def _slice_done(msg: str) -> bool:
+    """A chart log line that ends a slice (cbc_master.chart.slice_finished)."""
+    return msg.startswith("slice ") and " finished" in msg
+
+
 def _display(args, title: str, **kw):
     """The live progress display of a long command (cbc_master.live_progress; docs/cli.md, "Progress"):
     drawn when stderr is a terminal, else today's timestamped lines; --quiet and --log as documented."""
@@ -230,6 +255,16 @@ def build_parser(rig_default: str | None = None) -> argparse.ArgumentParser:
     n.add_argument("--overwrite", action="store_true", help="discard earlier noisy traces in OUT/noise/")
     n.add_argument("--workers", type=_workers, default=2, help="worker processes of each level's trace")
     _progress_options(n)
+    h = sub.add_parser("chart", help="the stability chart over a second parameter, slice by slice: Hopf and fold "
+                                     "curves and the unstable cycle's amplitude (the rig's [chart])")
+    h.add_argument("--rig", default=rig_default, help="rig file with a [chart] section (default: the tyre's)")
+    h.add_argument("--out", default="results", help="output folder (default: results; slices in OUT/chart/)")
+    h.add_argument("--quick", action="store_true", help="the rig file's [chart] quick_values")
+    h.add_argument("--resume", action="store_true", help="continue an interrupted chart, slice by slice")
+    h.add_argument("--overwrite", action="store_true", help="discard the slices in OUT/chart/ and run anew")
+    h.add_argument("--workers", type=_workers, default=2, help="worker processes (two chains of slices share them)")
+    h.add_argument("--scheduler", help="Dask distributed scheduler address (instead of local workers)")
+    _progress_options(h)
     c = sub.add_parser("check", help="check a rig file against an FMU and exit")
     c.add_argument("--fmu", help="plant FMU (default: [fmu] path of the rig file)")
     c.add_argument("--rig", required=True, help="rig file (TOML)")
@@ -285,7 +320,8 @@ def _run(args) -> int:
             raise UsageProblems([f"--out {args.out!r}: empty; give the output folder (--out . for the current one)"])
         if getattr(args, "out", None) is not None:
             _check_out(args.out, may_only_read=args.cmd == "trace" and args.resume)
-        return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study}[args.cmd](args)
+        return {"trace": _trace, "check": _check, "reproduce": _reproduce, "noise-study": _noise_study,
+                "chart": _chart}[args.cmd](args)
     except (RigError, UnusableFMUError, ServiceSetupError, UsageError) as e:
         return _error(e, 2, getattr(e, "fix", None))
     except (TraceFailed, FMUStepError) as e:

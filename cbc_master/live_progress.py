@@ -55,10 +55,12 @@ WARNING_PATTERNS = (
     r"^fold tip: no root",
     r"\bwarning\b",
 )
-_WARNING = re.compile("|".join(f"(?:{p})" for p in WARNING_PATTERNS), re.IGNORECASE)
+#: a chart's lines name their slice first ("[l=0.075] CBC point ..."): the patterns read what follows it
+SLICE_PREFIX = r"(?:\[[^\]]*\] )?"
+_WARNING = re.compile("|".join(f"(?:{p.replace('^', '^' + SLICE_PREFIX)})" for p in WARNING_PATTERNS), re.IGNORECASE)
 
-_CBC_POINT = re.compile(r"^(CBC point |branch start: )")
-_OPEN_LOOP_POINT = re.compile(r"^open loop \S+=\S+( \(kick\))?: A1=")
+_CBC_POINT = re.compile(rf"^{SLICE_PREFIX}(CBC point |branch start: |fold tracking: \S+=)")
+_OPEN_LOOP_POINT = re.compile(rf"^{SLICE_PREFIX}open loop \S+=\S+( \(kick\))?: A1=")
 
 
 def is_warning(msg: str) -> bool:

@@ -483,7 +483,8 @@ class Chart(Section):
         default=0.03)
     fold_offsets: list[Annotated[float, Strict(), Field(allow_inf_nan=False), Gt(0), Lt(1)]] = _unit(
         "1", "fold tracking: the CBC points that start a slice's fold, below the predicted fold amplitude by these "
-             "fractions of it (then a short trace through the fold)", default_factory=lambda: [0.08, 0.04])
+             "fractions of it (then a short trace through the fold): far enough below for the unstable branch to stand apart "
+             "from the stable one", default_factory=lambda: [0.16, 0.08])
     fold_points: Annotated[int, Strict(), Ge(2), Le(100)] = _unit(
         "", "fold tracking: most CBC points of the short trace through the fold", default=12)
     robustness: bool = _unit("", "trace every slice's unstable branch from its fold down to [continuation] A1_min "

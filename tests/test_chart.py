@@ -88,7 +88,9 @@ def test_robustness_branches_match_shooting(charted):
         branch = s["branch"]
         assert len(branch) >= 5
         assert min(p["A1"] for p in branch) < 0.2 * s["fold"]["A1"]  # down towards the Hopf end
-        for p in branch[:: max(1, len(branch) // 3)]:
+        eps_fold = s["fold"]["parameter"]
+        away = [p for p in branch if abs(p["parameter"] - eps_fold) > 0.01 * abs(eps_fold)]  # (shooting's own limit)
+        for p in away[:: max(1, len(away) // 3)]:
             A1, _ = ref.cycle(p["parameter"], "unstable", b=b)
             assert p["A1"] == pytest.approx(A1, rel=0.01), (b, p["parameter"])
 

@@ -354,7 +354,7 @@ def test_the_command_reference_has_a_section_and_every_option_of_each_command():
         for a in parser._actions:
             if a.option_strings and "-h" not in a.option_strings:
                 assert f"| `{a.option_strings[0]}" in section, (name, a.option_strings)
-    assert text.count("### `cbc-master ") == len(sub.choices) == 4
+    assert text.count("### `cbc-master ") == len(sub.choices) == 5
     # and `cbc-master --help` says what the program is before it lists the commands
     assert build_parser(rig_default="x").format_help().split("\n\n")[1] == \
         "Control-based continuation of periodic orbits of a plant FMU"

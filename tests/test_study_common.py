@@ -50,7 +50,7 @@ def test_update_report_rewrites_only_an_existing_report(tmp_path):
 
 def test_the_studies_import_the_shared_helpers_not_each_other():
     studies = {"study", "noise_study", "chart"}
-    for name in ("study", "noise_study"):  # (chart.py: once it takes its helpers from study_common)
+    for name in ("study", "noise_study", "chart"):
         path = ROOT / "cbc_master" / f"{name}.py"
         tree = ast.parse(path.read_text())
         imported = {(n.module or "").split(".")[-1] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
