@@ -18,9 +18,14 @@ not fold_bracket's own first jump to the middle of the bracket: see ``_bracket``
 or fold is null fails its row.
 Prints a markdown table with PASS/FAIL per row; exit status 1 if any check fails, 2 on a bad file or option.
 
-Cost (Intel Xeon @ 2.60GHz, compiled kernel cached): fold_bracket at l = 0.075 with 1.04x/0.97x takes
-5-7 s (9 runs of 40 s simulated; 29 s in a process that first compiles the kernel); this staircase
-takes about 14 runs; the linear checks take about 0.2 s per slice. ``--no-fold``: the linear checks only.
+The top cycle is reached from a kick at 1.1x the linear critical speed in steps of 5 % (see _top_cycle).
+Measured (staircase from two chart folds each): l = 0.06: 0.89294 / 0.89278; l = 0.075: 1.15988 / 1.15990
+(CBC fold 1.16258: +0.23 %); l = 0.09: 1.53971 / 1.53928 m/s.
+
+Cost (Intel Xeon @ 2.60GHz, 2 cores shared, compiled kernel cached): fold_bracket at l = 0.075 with
+1.04x/0.97x takes 5-7 s (9 runs of 40 s simulated; 29 s in a process that first compiles the kernel);
+this check takes 11-18 runs, 6-14 s a slice; the linear checks take about 0.2 s per slice.
+``--no-fold``: the linear checks only.
 """
 from __future__ import annotations
 
@@ -36,6 +41,7 @@ from pathlib import Path
 HOPF_TOL, FOLD_TOL, BRACKET_TOL = 1e-3, 3e-3, 5e-4
 ALIVE, GONE = 1.04, 0.97  # the open-loop fold is looked for between these multiples of the chart's fold
 STAIR = 0.005             # staircase step from ALIVE downwards, relative to V (see _bracket)
+A_MIN = 1e-3              # [rad] the cycle at the top must be a large one (not the rest state)
 
 
 class ChartError(ValueError):
@@ -104,6 +110,23 @@ def fold_slices(doc: dict, chosen: list[float] | None) -> list[dict]:
     return sorted(out, key=lambda s: s["value"])
 
 
+def _top_cycle(params, V_top: float):
+    """The large cycle at V_top, reached gently: kicked at 1.1x the linear critical speed (the rest is
+    unstable there, so the kick cannot fall back to it), then continued down in steps of at most 5 %.
+    fold.stable_cycle's kick at 1.5 m/s and one jump to V does not reach the cycle for every plant:
+    at l = 0.09 (open-loop fold 1.539 m/s, V_cr 2.318 m/s) it ends at rest."""
+    from tyre_caster.fold import run_cycle
+    from tyre_caster.linear import critical_speeds
+
+    first = next((c for c in critical_speeds(params) if c.loses_stability), None)
+    V = max(1.1 * first.V_cr, V_top) if first else max(1.5, V_top)
+    state = run_cycle(params, V, None, 8.0, 0.5).state
+    while V > V_top:
+        V = max(V / 1.05, V_top)
+        state = run_cycle(params, V, state, 8.0, 0.5).state
+    return run_cycle(params, V_top, state, 0.0, 3.0)  # settled: record 3 s more for A_ref
+
+
 def _bracket(job: tuple[str, float, float, float]) -> dict:
     """The open-loop fold between 1.04x and 0.97x of the chart's fold, bracketed to rel_tol of V.
 
@@ -116,13 +139,16 @@ def _bracket(job: tuple[str, float, float, float]) -> dict:
     CBC fold is 1.16258). After the staircase every jump is at most 0.5 % and halves from there.
     """
     from tyre_caster import ParameterError, PlantError, TyreParameters
-    from tyre_caster.fold import run_cycle, stable_cycle
+    from tyre_caster.fold import run_cycle
 
     name, value, V_fold, rel_tol = job
     t0, T = time.perf_counter(), 40.0
     params = TyreParameters(**{name: value})
     try:
-        top = stable_cycle(params, ALIVE * V_fold)
+        top = _top_cycle(params, ALIVE * V_fold)
+        if not top.amplitude > A_MIN:
+            return {"error": f"no large cycle at {ALIVE:g}x the chart's fold (V = {ALIVE * V_fold:.5f}, A1 = "
+                             f"{top.amplitude:.2e} rad): the open-loop fold is higher than that"}
         A_ref, state, hi, runs = top.amplitude, top.state, ALIVE * V_fold, 1
         V, lo = hi, None
         while lo is None:
@@ -135,6 +161,9 @@ def _bracket(job: tuple[str, float, float, float]) -> dict:
                 hi, state = V, c.state
             else:
                 lo = V
+        if runs == 2:  # gone at the first step: the top was not on the cycle, or the fold is > 3.5 % higher
+            return {"error": f"the cycle is gone already at {V:.5f} ({1 - STAIR / ALIVE:.4f}x the top): "
+                             f"the open-loop fold is more than {100 * (ALIVE - STAIR - 1):.1f} % above the chart's"}
         while hi - lo > rel_tol * V_fold * (1 + 1e-9):
             mid = 0.5 * (hi + lo)
             c = run_cycle(params, mid, state, T, 1.5)
