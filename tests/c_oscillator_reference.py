@@ -160,10 +160,13 @@ def _eps_bracket(b: float) -> tuple[float, float]:
     raise RuntimeError(f"no fold of cycles bracketed for b={b}")
 
 
-@lru_cache(maxsize=None)
 def fold_point(b: float = B) -> tuple[float, float, float, float]:
     """(eps_fold, A1, omega, v0) of the fold of cycles at b: where the stable and the unstable cycle meet."""
-    b = float(b)
+    return _fold_point(float(b))
+
+
+@lru_cache(maxsize=None)
+def _fold_point(b: float) -> tuple[float, float, float, float]:
     eps_f = brentq(lambda e: _height(e, b)[0], *_eps_bracket(b), xtol=1e-10)
     v0 = _height(eps_f, b)[1]
     return (eps_f, *_harmonic(v0, eps_f, b), v0)
