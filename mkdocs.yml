@@ -69,6 +69,7 @@ nav:
       - The rig file: rig-file.md
       - Bring your own FMU: bring-your-own-fmu.md
       - On a noisy rig: noisy-rig.md
+      - "Two parameters: the stability chart": chart.md
       - "Example: Hopf oscillator (pythonfmu)": examples/hopf_oscillator/README.md
       - "Example: C oscillator (plain C)": examples/c_oscillator/README.md
   - API reference:
@@ -85,7 +86,7 @@ extra:
                 cbc_master.rig, cbc_master.rig_file, cbc_master.fmu, cbc_master.control, cbc_master.measure,
                 cbc_master.evaluation, cbc_master.service, cbc_master.correctors, cbc_master.continuation,
                 cbc_master.records, cbc_master.journal, cbc_master.plots, cbc_master.rig_emulator,
-                cbc_master.noise_study]
+                cbc_master.noise_study, cbc_master.chart, cbc_master.live_progress]
     - name: tyre_caster
       title: tyre_caster (the plant)
       modules: [tyre_caster, tyre_caster.parameters, tyre_caster.plant, tyre_caster.simulate, tyre_caster.linear,

@@ -325,9 +325,14 @@ def track_fold(service: EvaluationService, pred: Prediction, offsets: list[float
                            offset=max(c.certificate_delta * A_t, c.certificate_delta_min),
                            release=c.certificate_periods)
         pt = solve_point(service, prob, corrector, points, "fold tracking, ")
+        if pt is not None and abs(pt.A1 - A_t) > 0.15 * A_t:
+            # an orbit far from the target: where the branch is flat in amplitude the parameter hardly tells
+            # the orbits apart, and this one may be either: start from the middle instead
+            return points + [pt], (f"the first point's orbit (A1={pt.A1:.4g}) lies far from its target "
+                                   f"A1_target={A_t:.4g}")
         if pt is None or pt.stability == "stable":
             misses += 1
-            if misses > 4:
+            if misses > 2:
                 break
             seen = "no orbit" if pt is None else f"a stable orbit ({cfg.parameter}={pt.parameter:.5g})"
             progress(f"fold tracking: {seen} at A1_target={A_t:.4g}: the fold lies lower")
@@ -342,6 +347,8 @@ def track_fold(service: EvaluationService, pred: Prediction, offsets: list[float
     if len(points) < 2:
         return points, (f"fewer than two CBC points on the unstable side near the predicted fold "
                         f"({cfg.parameter}={f.parameter:.5g}, A1={f.A1:.4g}) to trace through it from")
+    if not all(p.stability == "unstable" for p in points):  # (undetermined: the side is not certain)
+        return points, "a point next to the predicted fold was not certified unstable"
     return _through_fold(service, points, pred, max_points, corrector, progress)
 
 

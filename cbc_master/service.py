@@ -32,6 +32,8 @@ class ServiceSetupError(RuntimeError):
 
 
 def _evaluator(cfg: RigConfig, fmu_path: str, unzip_dir: str | None) -> Evaluator:
+    if unzip_dir is not None and not os.path.isdir(unzip_dir):  # the master's extraction, on another machine (a
+        unzip_dir = None                                         # Dask worker): this one extracts the FMU itself
     key = (fmu_path, repr(cfg))
     ev = _WORKER.get(key)
     if ev is None:
