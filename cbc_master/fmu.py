@@ -4,6 +4,15 @@ Why a class of its own: everything the master does to a plant goes through this 
 is the one place that knows fmpy. Variables are looked up by name (never by value reference),
 capability flags are read from the model description, and every FMI failure becomes a
 :class:`FMUStepError` carrying the FMU's own log messages.
+
+FMI 2.0 and FMI 3.0 co-simulation FMUs alike (chosen from the model description's ``fmiVersion``):
+for FMI 3.0 a thin adapter (:class:`_Slave3`) gives fmpy's ``FMU3Slave`` the calls the 2.0 path makes,
+and the variables are shown with the FMI 2.0 type name ``Real`` for ``Float64`` scalars (any other
+FMI 3.0 type keeps its name with a note, so a rig file naming it as a signal is refused by that
+name). Nothing above this module needs to know which standard a plant speaks. FMI 3.0's own rules:
+event mode is never requested (``eventModeUsed=false``; an FMU with Clock variables, which need it,
+is refused), early return is not allowed (``earlyReturnAllowed=false``), and a step that still
+returns early, asks for event handling or to terminate is a failed step naming what it did.
 """
 from __future__ import annotations
 
@@ -17,11 +26,13 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from fmpy import extract, platform, read_model_description, sharedLibraryExtension
+from fmpy import extract, platform, platform_tuple, read_model_description, sharedLibraryExtension
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Error)
 from fmpy import calloc, free
+from fmpy.fmi3 import (FMU3Slave, fmi3Boolean, fmi3Float64, fmi3InstanceEnvironment, fmi3IntermediateUpdateCallback,
+                       fmi3LogMessageCallback, fmi3ValueReference)
 from fmpy.logging import addLoggerProxy
 
 
@@ -133,6 +144,28 @@ def _route_log(env, instance, status, category, message) -> None:
     _LOGS.setdefault(name, []).append(
         f"[{status}] {category.decode(errors='replace') if category else ''}: "
         f"{message.decode(errors='replace') if message else ''}")
+
+
+#: FMI 3.0: the logger gets no instance name, only the instance environment the importer passed to
+#: fmi3InstantiateCoSimulation; each instance passes its own number, mapped here to its instance name
+_ENV_NAMES: dict[int, str] = {}
+_LOGGER3 = None
+
+
+def _route_log3(env, status, category, message) -> None:
+    name = _ENV_NAMES.get(env or 0, "")
+    _LOGS.setdefault(name, []).append(
+        f"[{status}] {category.decode(errors='replace') if category else ''}: "
+        f"{message.decode(errors='replace') if message else ''}")
+
+
+def _logger3():
+    """The one FMI 3.0 log-message callback of the process (immortal, as the FMI 2.0 one)."""
+    global _LOGGER3
+    if _LOGGER3 is None:
+        _LOGGER3 = fmi3LogMessageCallback(_route_log3)
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(_LOGGER3))
+    return _LOGGER3
 
 
 def _callbacks() -> fmi2CallbackFunctions:
@@ -247,8 +280,9 @@ def _instantiate_fix(log: list[str]) -> str:
 
 
 class UnusableFMUError(ValueError):
-    """An FMU this master cannot drive, named before any work is done: not FMI 2.0 co-simulation,
-    a model description that does not parse or validate, or no binary for this platform."""
+    """An FMU this master cannot drive, named before any work is done: not FMI 2.0 or 3.0 co-simulation
+    (or an FMI 3.0 one that needs event mode), a model description that does not parse or validate,
+    or no binary for this platform."""
 
 
 class FMUCacheError(UnusableFMUError):
@@ -263,44 +297,64 @@ class FMUCacheError(UnusableFMUError):
         return (type(self), (str(self), self.fix))
 
 
-DRIVES = "this master drives FMI 2.0 co-simulation FMUs"
+DRIVES = "this master drives FMI 2.0 and 3.0 co-simulation FMUs"
+
+
+def is_fmi3(md) -> bool:
+    """An FMI 3.0 model description (fmiVersion 3.0, or a later 3.x)."""
+    return str(md.fmiVersion).startswith("3.")
 
 
 def read_description(fmu_path: str | Path):
-    """The FMU's model description, refused with the reason unless it is a valid FMI 2.0
-    co-simulation description. Why here: an FMU from another tool may be FMI 1.0 or 3.0, model
-    exchange only, or malformed; fmpy's own exception (lxml's, a schema report) is no message."""
+    """The FMU's model description, refused with the reason unless it is a valid FMI 2.0 or 3.0
+    co-simulation description this master can drive. Why here: an FMU from another tool may be
+    FMI 1.0, model exchange only, need FMI 3.0's event mode, or be malformed; fmpy's own exception
+    (lxml's, a schema report) is no message."""
     try:
         md = read_model_description(str(fmu_path))
     except Exception as e:  # fmpy's ValidationError, lxml's XMLSyntaxError, ...: whatever the file makes it raise
         lines = [x.strip() for x in str(e).strip().splitlines() if x.strip()] or [type(e).__name__]
         raise UnusableFMUError(f"FMU {fmu_path}: modelDescription.xml is not a valid FMI model description: "
                                + " ".join(lines[:4]) + (" ..." if len(lines) > 4 else "")) from e
-    if md.fmiVersion != "2.0":
+    if md.fmiVersion != "2.0" and not is_fmi3(md):
         raise UnusableFMUError(f"FMU {fmu_path}: FMI {md.fmiVersion}; {DRIVES}")
     if md.coSimulation is None:
-        raise UnusableFMUError(f"FMU {fmu_path}: model exchange only (no <CoSimulation>); {DRIVES}")
+        other = "scheduled execution" if getattr(md, "scheduledExecution", None) is not None else "model exchange"
+        raise UnusableFMUError(f"FMU {fmu_path}: {other} only (no <CoSimulation>); {DRIVES}")
+    if is_fmi3(md):
+        clocks = [v.name for v in md.modelVariables if v.type == "Clock"]
+        if clocks:
+            raise UnusableFMUError(
+                f"FMU {fmu_path}: FMI 3.0 co-simulation with Clock variables ({', '.join(clocks[:3])}"
+                f"{', ...' if len(clocks) > 3 else ''}): it requires event mode, which this master does not use "
+                f"(eventModeUsed=false); {DRIVES} that step without event mode")
     return md
 
 
-def check_binary(fmu_path: str | Path, model_identifier: str) -> None:
+def binary_path(model_identifier: str, fmi3: bool = False) -> str:
+    """The FMU's shared library for this platform, inside the FMU: binaries/linux64/... (FMI 2.0) or
+    binaries/x86_64-linux/... (FMI 3.0 names platforms by a tuple)."""
+    return f"binaries/{platform_tuple if fmi3 else platform}/{model_identifier}{sharedLibraryExtension}"
+
+
+def check_binary(fmu_path: str | Path, model_identifier: str, fmi3: bool = False) -> None:
     """Refuse an FMU without a shared library for this platform (a Windows-only FMU here), naming the
     platforms it has, before an instance is attempted (fmpy would raise a bare Exception then)."""
-    lib = f"binaries/{platform}/{model_identifier}{sharedLibraryExtension}"
+    lib = binary_path(model_identifier, fmi3)
     with zipfile.ZipFile(fmu_path) as z:
         names = z.namelist()
     if lib not in names:
         has = sorted({n.split("/")[1] for n in names if n.startswith("binaries/") and n.count("/") >= 2})
         sources = " (only sources/: build its binary for this platform first)" if any(
             n.startswith("sources/") for n in names) and not has else ""
-        raise UnusableFMUError(f"FMU {fmu_path}: no binary for {platform} ({lib}); "
+        raise UnusableFMUError(f"FMU {fmu_path}: no binary for {lib.split('/')[1]} ({lib}); "
                                f"it has {', '.join(has) if has else 'no binaries'}{sources}")
 
 
 def check_usable(fmu_path: str | Path):
     """The model description of an FMU this master can drive (read_description, check_binary)."""
     md = read_description(fmu_path)
-    check_binary(fmu_path, md.coSimulation.modelIdentifier)
+    check_binary(fmu_path, md.coSimulation.modelIdentifier, is_fmi3(md))
     return md
 
 
@@ -334,6 +388,81 @@ def extract_cached(fmu_path: str | Path, cache_root: str | Path | None = None) -
     return target
 
 
+class _Variable3:
+    """An FMI 3.0 model variable as the rest of the master reads one: the same attributes as fmpy's
+    (name, valueReference, causality, variability, initial, start, min, max, ...), and ``type`` the FMI
+    2.0 name ``Real`` for a Float64 scalar. Any other type (Float32, Int32, Boolean, an array, ...) keeps
+    its FMI 3.0 name with a note, so a check naming the types it takes refuses it by that name."""
+
+    def __init__(self, v):
+        self._v = v
+        dims = getattr(v, "dimensions", None)
+        if v.type == "Float64" and not dims:
+            self.type = "Real"
+        elif dims:
+            self.type = f"{v.type} array (FMI 3.0: only scalar Float64 variables can be signals)"
+        else:
+            self.type = f"{v.type} (FMI 3.0: only Float64 variables can be signals)"
+        self.fmi3_type = v.type
+
+    def __getattr__(self, name):
+        return getattr(self._v, name)
+
+    def __reduce__(self):  # (pickled with a model description: rebuilt from the fmpy variable)
+        return (_Variable3, (self._v,))
+
+
+class _Slave3(FMU3Slave):
+    """fmpy's FMI 3.0 co-simulation slave with the calls PlantFMU makes of an FMI 2.0 one (setReal for
+    fmi3SetFloat64, getFMUstate for fmi3GetFMUState, ...). Instantiated with this module's logger and
+    an instance environment that names the instance, without event mode, early return or
+    intermediate updates."""
+
+    def __init__(self, env_id: int, **kwargs):
+        super().__init__(**kwargs)
+        self.env_id = env_id
+        self._start_time = 0.0
+        self.last_step = (False, False, False, 0.0)
+
+    def instantiate(self, callbacks=None, loggingOn=True):
+        self.intermediateUpdate = fmi3IntermediateUpdateCallback()  # NULL: providesIntermediateUpdate unused
+        resources = os.path.join(self.unzipDirectory, "resources") + os.path.sep
+        self.component = self.fmi3InstantiateCoSimulation(
+            self.instanceName.encode("utf-8"), self.guid.encode("utf-8"), resources.encode("utf-8"),
+            fmi3Boolean(False), fmi3Boolean(loggingOn), fmi3Boolean(False), fmi3Boolean(False),
+            (fmi3ValueReference * 0)(), 0, fmi3InstanceEnvironment(self.env_id), _logger3(), self.intermediateUpdate)
+        if not self.component:
+            raise Exception("Failed to instantiate FMU")
+
+    def setupExperiment(self, tolerance=None, startTime=0.0):  # FMI 3.0: part of fmi3EnterInitializationMode
+        self._start_time = startTime
+
+    def enterInitializationMode(self):
+        super().enterInitializationMode(startTime=self._start_time)
+
+    def setReal(self, vr, values):
+        self.setFloat64(vr, values)
+
+    def getReal(self, vr):
+        return self.getFloat64(vr)
+
+    def doStep(self, currentCommunicationPoint, communicationStepSize, noSetFMUStatePriorToCurrentPoint=False):
+        self.last_step = super().doStep(currentCommunicationPoint, communicationStepSize,
+                                        noSetFMUStatePriorToCurrentPoint)
+        return self.last_step
+
+    getFMUstate = FMU3Slave.getFMUState
+    setFMUstate = FMU3Slave.setFMUState
+    freeFMUstate = FMU3Slave.freeFMUState
+    serializeFMUstate = FMU3Slave.serializeFMUState
+
+    def deSerializeFMUstate(self, data: bytes):
+        return self.deserializeFMUState(data)
+
+    def free_instance(self) -> None:
+        self.fmi3FreeInstance(self.component)
+
+
 @dataclass
 class Capabilities:
     can_get_set_state: bool
@@ -343,7 +472,7 @@ class Capabilities:
 
 @dataclass(eq=False)
 class PlantFMU:
-    """One co-simulation instance of a plant FMU (FMI 2.0)."""
+    """One co-simulation instance of a plant FMU (FMI 2.0 or 3.0: the same calls either way)."""
 
     path: Path
     unzip_dir: Path | None = None
@@ -354,12 +483,14 @@ class PlantFMU:
         self.log: list[str] = _LOGS.setdefault(self.instance_name, [])
         self.path = Path(self.path)
         self.md = check_usable(self.path)
-        self.variables = {v.name: v for v in self.md.modelVariables}
+        #: the FMI 3.0 path (the model description's fmiVersion); only this module reads it
+        self.fmi3 = is_fmi3(self.md)
+        self.variables = {v.name: (_Variable3(v) if self.fmi3 else v) for v in self.md.modelVariables}
         cs = self.md.coSimulation
         self.capabilities = Capabilities(bool(cs.canGetAndSetFMUstate), bool(cs.canSerializeFMUstate),
                                          bool(cs.canHandleVariableCommunicationStepSize))
         self.unzip_dir = Path(self.unzip_dir) if self.unzip_dir else extract_cached(self.path)
-        self._slave: FMU2Slave | None = None
+        self._slave: FMU2Slave | _Slave3 | None = None
         #: the instance is in stepComplete or stepFailed, the FMI 2.0 states in which fmi2Terminate is
         #: allowed (not in instantiated or initializationMode, after a refused initialisation, nor after a
         #: call that returned fmi2Error or fmi2Fatal): close() terminates only then
@@ -372,7 +503,8 @@ class PlantFMU:
             with _fmu_code():
                 return fn(*args)
         except FMICallException as e:
-            if getattr(e, "status", fmi2Error) >= fmi2Error:  # FMI 2.0's error state: free or reset only
+            # FMI 2.0's error state, FMI 3.0's fmi3Error/fmi3Fatal (the same codes): free or reset only
+            if getattr(e, "status", fmi2Error) >= fmi2Error:
                 self._stepping = False
             raise FMUStepError(f"{what} failed at t={self.time:.6g} s: {e}", self.log) from None
 
@@ -381,13 +513,18 @@ class PlantFMU:
         if self._slave is not None:  # an instance whose initialisation was refused: free it first
             self.close()
         self.log.clear()
-        lib = f"binaries/{platform}/{self.md.coSimulation.modelIdentifier}{sharedLibraryExtension}"
+        lib = binary_path(self.md.coSimulation.modelIdentifier, self.fmi3)
         cwd = os.getcwd()  # (fmpy changes into the binary's folder and stays there when loading fails)
+        kwargs = dict(guid=self.md.guid, unzipDirectory=str(self.unzip_dir),
+                      modelIdentifier=self.md.coSimulation.modelIdentifier, instanceName=self.instance_name)
         try:
             with _fmu_code():
-                slave = FMU2Slave(guid=self.md.guid, unzipDirectory=str(self.unzip_dir),
-                                  modelIdentifier=self.md.coSimulation.modelIdentifier,
-                                  instanceName=self.instance_name)
+                if self.fmi3:
+                    env_id = next(_IDS) + 1  # (never 0: a NULL environment names no instance)
+                    _ENV_NAMES[env_id] = self.instance_name
+                    slave = _Slave3(env_id, **kwargs)
+                else:
+                    slave = FMU2Slave(**kwargs)
         except Exception as e:  # fmpy: a bare Exception around the loader's OSError
             cause = str(e.__context__ or e)
             cause = cause.split(f"{sharedLibraryExtension}: ", 1)[-1] if sharedLibraryExtension in cause else cause
@@ -400,14 +537,17 @@ class PlantFMU:
             with _fmu_code():
                 slave.instantiate(callbacks=_callbacks(), loggingOn=True)
         except Exception:  # fmpy: "Failed to instantiate model" (fmi2Instantiate returned NULL)
-            raise FMURefused(f"FMU {self.path.name}: fmi2Instantiate refused to make an instance", self.log,
+            call = "fmi3InstantiateCoSimulation" if self.fmi3 else "fmi2Instantiate"
+            raise FMURefused(f"FMU {self.path.name}: {call} refused to make an instance", self.log,
                              fix=_instantiate_fix(self.log)) from None
         self._slave = slave
         _LIVE.add(self)
         _LIBRARIES.setdefault(str(self._slave.dll._name), self._slave.dll)
         # start values go in before fmi2EnterInitializationMode: the one window in which FMI 2.0 lets an
         # importer set every kind of start value (parameters, inputs, outputs/locals with initial
-        # exact or approx; "approx" ones may not be set in initialisation mode)
+        # exact or approx; "approx" ones may not be set in initialisation mode). FMI 3.0 the same, in
+        # Instantiated (before fmi3EnterInitializationMode, which takes the start time; then straight
+        # to Step Mode: no event mode)
         fix = ("change the start values or parameter the FMU refuses ([start], [kick] start, [parameter] range; "
                "its log names them)")
         try:
@@ -457,7 +597,11 @@ class PlantFMU:
                     pass
             # free the instance but keep the shared library loaded: unloading a pythonfmu binary
             # while the interpreter still holds objects it created corrupts the heap at exit
-            self._slave.fmi2FreeInstance(self._slave.component)
+            if self.fmi3:
+                self._slave.free_instance()
+                _ENV_NAMES.pop(self._slave.env_id, None)
+            else:
+                self._slave.fmi2FreeInstance(self._slave.component)
             self._slave = None
 
     def __enter__(self) -> "PlantFMU":
@@ -475,6 +619,8 @@ class PlantFMU:
             v = self.variables[name]
             if v.type == "Real":
                 self._call(f"setReal({name})", self._slave.setReal, [v.valueReference], [float(value)])
+            elif self.fmi3:
+                raise TypeError(f"variable {name}: type {v.type}")
             elif v.type in ("Integer", "Enumeration"):
                 self._call(f"setInteger({name})", self._slave.setInteger, [v.valueReference], [int(value)])
             elif v.type == "Boolean":
@@ -487,23 +633,45 @@ class PlantFMU:
 
     def get(self, name: str) -> float | int | bool:
         v = self.variables[name]
-        getter = {"Real": self._slave.getReal, "Integer": self._slave.getInteger,
-                  "Enumeration": self._slave.getInteger, "Boolean": self._slave.getBoolean}[v.type]
+        getters = {"Real": self._slave.getReal}
+        if not self.fmi3:
+            getters.update({"Integer": self._slave.getInteger, "Enumeration": self._slave.getInteger,
+                            "Boolean": self._slave.getBoolean})
+        if v.type not in getters:
+            raise TypeError(f"variable {name}: type {v.type} not supported")
+        getter = getters[v.type]
         return self._call(f"get({name})", getter, [v.valueReference])[0]
 
     def set_reals(self, vrs: list[int], values: list[float]) -> None:
         self._call("setReal", self._slave.setReal, vrs, values)
 
     def do_step(self, dt: float) -> None:
-        self._call("doStep", self._slave.doStep, self.time, dt)
-        self._stepping = True  # (a step taken: stepComplete)
+        if self.fmi3:
+            # fmi3DoStep's outputs: instantiated with eventModeUsed=false and earlyReturnAllowed=false, an
+            # FMU must complete the step; one that returns early, or asks for event handling or to stop, did
+            # not take the step the master asked for: a failed step that says which
+            no_set_prior = not self.capabilities.can_get_set_state  # (the master restores earlier states)
+            event, stop, early, last = self._call("doStep", self._slave.doStep, self.time, dt, no_set_prior)
+            self._stepping = True  # (the call returned OK or warning: Step Mode)
+            what = [w for w, flag in (("eventHandlingNeeded", event), ("terminateSimulation", stop),
+                                      ("earlyReturn", early)) if flag]
+            if what:
+                raise FMUStepError(
+                    f"doStep failed at t={self.time:.6g} s: fmi3DoStep returned {' and '.join(what)}=true"
+                    + (f" (lastSuccessfulTime={last:.9g})" if early else "")
+                    + "; this master steps without event mode or early return (eventModeUsed=false, "
+                      "earlyReturnAllowed=false)", self.log)
+        else:
+            self._call("doStep", self._slave.doStep, self.time, dt)
+            self._stepping = True  # (a step taken: stepComplete)
         self.time += dt
 
     # ---- state ----------------------------------------------------------------------------------
     def get_state(self):
         """Opaque FMU state with the current time; only when the FMU declares the capability."""
         if not self.capabilities.can_get_set_state:
-            raise RuntimeError(f"{self.path.name} does not declare canGetAndSetFMUstate")
+            raise RuntimeError(f"{self.path.name} does not declare "
+                               f"{'canGetAndSetFMUState' if self.fmi3 else 'canGetAndSetFMUstate'}")
         return (self._call("getFMUstate", self._slave.getFMUstate), self.time)
 
     def set_state(self, state) -> None:

@@ -27,6 +27,13 @@ def settable_before_initialisation(var) -> bool:
     return var.variability != "constant" and effective_initial(var) in ("exact", "approx")
 
 
+def set_between_steps(var) -> bool:
+    """A parameter the master changes between steps of one instance: a tunable one. A fixed parameter, and
+    an FMI 3.0 structural parameter of any variability (this master uses no Reconfiguration Mode), is
+    set before initialisation of a new instance at each value."""
+    return var.variability == "tunable" and var.causality == "parameter"
+
+
 def effective_initial(var) -> str | None:
     """``initial`` as declared, else the standard's default for the causality/variability pair."""
     if var.initial:
@@ -145,11 +152,14 @@ def check_rig(cfg: RigConfig, fmu: PlantFMU) -> list[str]:
         if need(name, role, {"output"}) and v[name].type != "Real":
             problems.append(f"{role} '{name}': type {v[name].type}, expected Real")
     for name in cfg.record:
-        need(name, "record", {"output", "local"})
+        if need(name, "record", {"output", "local"}) and v[name].type not in ("Real", "Integer", "Enumeration",
+                                                                                "Boolean"):
+            problems.append(f"record '{name}': type {v[name].type} cannot be recorded")
     for name in cfg.plant_torque:
         if need(name, "plant_torque", {"output", "local"}) and v[name].type != "Real":
             problems.append(f"plant_torque '{name}': type {v[name].type}, expected Real")
-    if need(cfg.parameter, "parameter", {"parameter"}):
+    # (FMI 3.0's structuralParameter: set before initialisation only, so re-instantiated at each value)
+    if need(cfg.parameter, "parameter", {"parameter", "structuralParameter"}):
         var = v[cfg.parameter]
         if var.variability not in ("tunable", "fixed"):
             problems.append(f"parameter '{cfg.parameter}': variability is '{var.variability}', expected tunable "
@@ -157,7 +167,7 @@ def check_rig(cfg: RigConfig, fmu: PlantFMU) -> list[str]:
         if var.type != "Real":
             problems.append(f"parameter '{cfg.parameter}': type {var.type}, expected Real")
         emu = cfg.file.emulator
-        if emu is not None and emu.parameter_ripple > 0 and var.variability != "tunable":
+        if emu is not None and emu.parameter_ripple > 0 and not set_between_steps(var):
             problems.append(f"[emulator] parameter_ripple={emu.parameter_ripple}: the parameter '{cfg.parameter}' is "
                             f"{var.variability}, a ripple needs a tunable one (set parameter_ripple = 0)")
         for end in cfg.parameter_range:
@@ -273,7 +283,7 @@ class Rig:
         self.steps = 0        # communication steps of length dt this rig made (cost accounting: exact, so
         self.odd_time = 0.0   # an evaluation's cost does not depend on what ran before it); other steps' time
         #: a tunable parameter is set between steps; a fixed one needs a new instance per value
-        self.tunable = f.variables[cfg.parameter].variability == "tunable"
+        self.tunable = set_between_steps(f.variables[cfg.parameter])
         self.value: float | None = None  # the parameter value of the running instance
         #: (A1, A0, omega, top) of the last orbit measured on the running instance (restarts start there)
         self.orbit: tuple[float, float, float, float] = (0.0, 0.0, 1.0, math.nan)

@@ -187,7 +187,7 @@ def foreign_fmu(path: Path, description: str, *entries: str) -> Path:
 
 
 def test_fmus_this_master_cannot_drive_are_refused_by_name_before_any_work(ref, tmp_path, capsys):
-    """FMUs from elsewhere: model exchange only, FMI 3.0, a malformed description, binaries for other
+    """FMUs from elsewhere: model exchange only, FMI 3.0 without an FMI 3.0 binary, a malformed description, binaries for other
     platforms only, sources only. `check` and `trace` say what is wrong (exit 2, no traceback) and
     `trace` makes no output folder."""
     from cbc_master import cli as cli_module
@@ -195,8 +195,10 @@ def test_fmus_this_master_cannot_drive_are_refused_by_name_before_any_work(ref, 
 
     rig, _, _ = ref
     cases = [(foreign_fmu(tmp_path / "me.fmu", ME_ONLY), "model exchange only (no <CoSimulation>); "
-              "this master drives FMI 2.0 co-simulation FMUs"),
-             (foreign_fmu(tmp_path / "v3.fmu", FMI3, "binaries/linux64/m.so"), "FMI 3.0; this master drives"),
+              "this master drives FMI 2.0 and 3.0 co-simulation FMUs"),
+             # (FMI 3.0 names platforms by tuple: an FMI 3.0 binary under FMI 2.0's folder name is no binary)
+             (foreign_fmu(tmp_path / "v3.fmu", FMI3, "binaries/linux64/m.so"),
+              "no binary for x86_64-linux (binaries/x86_64-linux/m.so); it has linux64"),
              (foreign_fmu(tmp_path / "bad.fmu", CO_SIMULATION[:180]),
               "modelDescription.xml is not a valid FMI model description: "),
              (foreign_fmu(tmp_path / "win.fmu", CO_SIMULATION, "binaries/win64/m.dll", "binaries/darwin64/m.dylib"),

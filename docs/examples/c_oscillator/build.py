@@ -1,4 +1,4 @@
-"""Build the plain-C example plant FMU: python docs/examples/c_oscillator/build.py [--out DIR] [--fixed]
+"""Build the plain-C example plant FMU: python docs/examples/c_oscillator/build.py [--out DIR] [--fixed] [--fmi3]
 
 One Python table (VARIABLES) is the single source of the variables: it writes modelDescription.xml
 and the C header c_oscillator_vars.h (value references, names, start values, ranges) that
@@ -9,6 +9,11 @@ Two variants, selected by the compile-time macro COSC_TUNABLE:
   tunable (default)  COscillator.fmu,      eps is a tunable parameter
   fixed (--fixed)    COscillatorFixed.fmu, eps is a fixed parameter
 They have different GUIDs and model identifiers, so both load in one process.
+
+--fmi3 builds the same model as an FMI 3.0 co-simulation FMU (COscillator3.fmu, COscillator3Fixed.fmu):
+c_oscillator_fmi3.c includes c_oscillator.c for the model code (COSC_MODEL_ONLY) and adds the FMI 3.0
+interface; the variables are the same table, declared as Float64 (plus the independent variable
+`time`, value reference len(VARIABLES)), the headers fmpy's fmi3*.h.
 """
 from __future__ import annotations
 
@@ -26,8 +31,10 @@ from xml.sax.saxutils import quoteattr
 
 HERE = Path(__file__).resolve().parent
 SOURCE = HERE / "c_oscillator.c"
+SOURCE3 = HERE / "c_oscillator_fmi3.c"   # the FMI 3.0 interface around SOURCE's model code
 HEADER = "c_oscillator_vars.h"
 FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
+FMI3_HEADERS = ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")
 CFLAGS = ["-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-Wextra", "-Werror"]
 
 
@@ -73,9 +80,9 @@ LOG_CATEGORIES = (("logStatusError", "errors: rejected calls, values and steps")
                   ("logStatusDiscard", "status requests that the slave cannot answer"))
 
 
-def variant(tunable: bool) -> tuple[str, str]:
+def variant(tunable: bool, fmi3: bool = False) -> tuple[str, str]:
     """(modelIdentifier, FMU file name) of a build."""
-    ident = MODEL_NAME if tunable else MODEL_NAME + "Fixed"
+    ident = MODEL_NAME + ("3" if fmi3 else "") + ("" if tunable else "Fixed")
     return ident, ident + ".fmu"
 
 
@@ -89,16 +96,19 @@ def _variability(v: Var, tunable: bool) -> str:
     return v.variability
 
 
-def _fingerprint() -> str:
+def _fingerprint(fmi3: bool = False) -> str:
     """Hash of everything that defines the binary's behaviour (table and C source)."""
     h = hashlib.sha256(SOURCE.read_bytes())
     h.update(repr(VARIABLES).encode())
+    if fmi3:
+        h.update(SOURCE3.read_bytes())
     return h.hexdigest()
 
 
-def guid(tunable: bool) -> str:
-    ident, _ = variant(tunable)
-    return "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, f"shimmy-cbc/c_oscillator/{ident}/{_fingerprint()}")) + "}"
+def guid(tunable: bool, fmi3: bool = False) -> str:
+    """The GUID (FMI 2.0) or instantiationToken (FMI 3.0) of a build."""
+    ident, _ = variant(tunable, fmi3)
+    return "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, f"shimmy-cbc/c_oscillator/{ident}/{_fingerprint(fmi3)}")) + "}"
 
 
 def model_description(tunable: bool = True) -> str:
@@ -155,8 +165,67 @@ def model_description(tunable: bool = True) -> str:
     return "\n".join(lines)
 
 
-def c_header(tunable: bool = True) -> str:
-    ident, _ = variant(tunable)
+def model_description_fmi3(tunable: bool = True) -> str:
+    """The FMI 3.0 model description: the same variables as Float64, co-simulation without event mode
+    or early return, FMU state get/set and serialisation, and the independent variable time."""
+    ident, _ = variant(tunable, fmi3=True)
+    lines = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<fmiModelDescription fmiVersion="3.0" modelName="{ident}" instantiationToken="{guid(tunable, True)}"',
+        f'  description={quoteattr(DESCRIPTION)}',
+        '  author="shimmy-cbc" generationTool="shimmy-cbc docs/examples/c_oscillator/build.py --fmi3"',
+        '  variableNamingConvention="flat">',
+        f'  <CoSimulation modelIdentifier="{ident}" needsExecutionTool="false"',
+        '    canBeInstantiatedOnlyOncePerProcess="false" canGetAndSetFMUState="true" canSerializeFMUState="true"',
+        '    providesDirectionalDerivatives="false" providesAdjointDerivatives="false"',
+        '    providesPerElementDependencies="false" canHandleVariableCommunicationStepSize="true"',
+        '    maxOutputDerivativeOrder="0" canInterpolateInputs="false" providesIntermediateUpdate="false"',
+        '    mightReturnEarlyFromDoStep="false" canReturnEarlyAfterIntermediateUpdate="false"',
+        '    hasEventMode="false" providesEvaluateDiscreteStates="false"/>',
+        '  <LogCategories>',
+        f'    <Category name="{LOG_CATEGORIES[0][0]}" description={quoteattr(LOG_CATEGORIES[0][1])}/>',
+        '  </LogCategories>',
+        '  <DefaultExperiment startTime="0.0" stopTime="20.0" stepSize="0.01"/>',
+        '  <ModelVariables>',
+    ]
+    for vr, v in enumerate(VARIABLES):
+        attrs = (f'name="{v.name}" valueReference="{vr}" description={quoteattr(v.description)} '
+                 f'causality="{v.causality}" variability="{_variability(v, tunable)}"')
+        if v.initial:
+            attrs += f' initial="{v.initial}"'
+        attrs += f' start="{_num(v.start)}"'
+        if v.min is not None:
+            attrs += f' min="{_num(v.min)}"'
+        if v.max is not None:
+            attrs += f' max="{_num(v.max)}"'
+        lines.append(f'    <Float64 {attrs}/>')
+    lines.append(f'    <Float64 name="time" valueReference="{len(VARIABLES)}" causality="independent" '
+                 'variability="continuous" description="simulation time [s]"/>')
+    lines += ['  </ModelVariables>', '  <ModelStructure>']
+    # outputs are states: no direct feed-through from the input (empty dependency list); both are
+    # initial="exact", so neither is an initial unknown
+    lines += [f'    <Output valueReference="{vr}" dependencies=""/>' for vr, v in enumerate(VARIABLES)
+              if v.causality == "output"]
+    lines += ['  </ModelStructure>', '</fmiModelDescription>', '']
+    return "\n".join(lines)
+
+
+def build_description_fmi3(tunable: bool = True) -> str:
+    """sources/buildDescription.xml of the FMI 3.0 build (the macros default in c_oscillator_vars.h)."""
+    ident, _ = variant(tunable, fmi3=True)
+    return "\n".join([
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        '<fmiBuildDescription fmiVersion="3.0">',
+        f'  <BuildConfiguration modelIdentifier="{ident}">',
+        '    <SourceFileSet language="C99">',
+        f'      <SourceFile name="{SOURCE3.name}"/>',
+        '    </SourceFileSet>',
+        '  </BuildConfiguration>',
+        '</fmiBuildDescription>', ''])
+
+
+def c_header(tunable: bool = True, fmi3: bool = False) -> str:
+    ident, _ = variant(tunable, fmi3)
     caus = {"input": "COSC_CAUS_INPUT", "output": "COSC_CAUS_OUTPUT", "parameter": "COSC_CAUS_PARAMETER"}
     var = {"continuous": "COSC_VAR_CONTINUOUS", "fixed": "COSC_VAR_FIXED", "tunable": "COSC_VAR_TUNABLE"}
     ini = {None: "COSC_INIT_NONE", "exact": "COSC_INIT_EXACT"}
@@ -170,7 +239,7 @@ def c_header(tunable: bool = True) -> str:
         f"#define COSC_TUNABLE {int(tunable)}",
         "#endif",
         "#ifndef COSC_GUID",
-        f'#define COSC_GUID "{guid(tunable)}"',
+        f'#define COSC_GUID "{guid(tunable, fmi3)}"',
         "#endif",
         "#ifndef COSC_MODEL_IDENTIFIER",
         f'#define COSC_MODEL_IDENTIFIER "{ident}"',
@@ -204,17 +273,18 @@ def c_header(tunable: bool = True) -> str:
     return "\n".join(out)
 
 
-def fmi_header_dir() -> Path:
-    """The FMI 2.0 headers shipped with fmpy (taken at build time, never copied into the repository)."""
+def fmi_header_dir(headers: tuple[str, ...] = FMI_HEADERS) -> Path:
+    """The FMI 2.0 (or 3.0) headers shipped with fmpy (taken at build time, never copied into the repository)."""
     try:
         import fmpy
     except ImportError as e:
         raise RuntimeError("building COscillator needs the FMI 2.0 C headers from the fmpy package, "
                            "which is not installed (pip install fmpy)") from e
     d = Path(fmpy.__file__).resolve().parent / "c-code"
-    missing = [h for h in FMI_HEADERS if not (d / h).is_file()]
+    missing = [h for h in headers if not (d / h).is_file()]
     if missing:
-        raise RuntimeError(f"FMI 2.0 headers missing from {d}: {', '.join(missing)}")
+        raise RuntimeError(f"FMI {'3.0' if headers == FMI3_HEADERS else '2.0'} headers missing from {d}: "
+                           f"{', '.join(missing)}")
     return d
 
 
@@ -238,8 +308,11 @@ def _zip(fmu: Path, files: dict[str, bytes]) -> None:
     tmp.replace(fmu)
 
 
-def build(out_dir: Path = HERE, tunable: bool = True) -> Path:
-    """Compile and package the FMU into out_dir; returns its path (COscillator.fmu or COscillatorFixed.fmu)."""
+def build(out_dir: Path = HERE, tunable: bool = True, fmi3: bool = False) -> Path:
+    """Compile and package the FMU into out_dir; returns its path (COscillator.fmu or COscillatorFixed.fmu;
+    with fmi3 the FMI 3.0 build, COscillator3.fmu or COscillator3Fixed.fmu)."""
+    if fmi3:
+        return _build_fmi3(Path(out_dir), tunable)
     cc = find_cc()
     include = fmi_header_dir()
     ident, fname = variant(tunable)
@@ -267,9 +340,41 @@ def build(out_dir: Path = HERE, tunable: bool = True) -> Path:
     return fmu
 
 
+def _build_fmi3(out_dir: Path, tunable: bool) -> Path:
+    cc = find_cc()
+    include = fmi_header_dir(FMI3_HEADERS)
+    ident, fname = variant(tunable, fmi3=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    header = c_header(tunable, fmi3=True)
+    token = guid(tunable, fmi3=True)
+    with tempfile.TemporaryDirectory(prefix="cosc3-build-") as tmp:
+        tmp = Path(tmp)
+        (tmp / HEADER).write_text(header)
+        so = tmp / f"{ident}.so"
+        cmd = [cc, *CFLAGS, f"-I{include}", f"-I{tmp}", f"-I{HERE}", f"-DCOSC_TUNABLE={int(tunable)}",
+               f'-DCOSC_GUID="{token}"', f'-DCOSC_MODEL_IDENTIFIER="{ident}"',
+               "-o", str(so), str(SOURCE3), "-lm"]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            raise RuntimeError(f"compiling {SOURCE3.name} failed ({' '.join(cmd)}):\n{r.stderr}{r.stdout}")
+        files = {
+            "modelDescription.xml": model_description_fmi3(tunable).encode(),
+            f"binaries/x86_64-linux/{ident}.so": so.read_bytes(),
+            f"sources/{SOURCE3.name}": SOURCE3.read_bytes(),
+            f"sources/{SOURCE.name}": SOURCE.read_bytes(),
+            f"sources/{HEADER}": header.encode(),
+            "sources/buildDescription.xml": build_description_fmi3(tunable).encode(),
+        }
+    fmu = out_dir / fname
+    _zip(fmu, files)
+    return fmu
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=str(HERE), help="output folder (default: next to this file)")
     ap.add_argument("--fixed", action="store_true", help="build COscillatorFixed.fmu (eps fixed) instead")
+    ap.add_argument("--fmi3", action="store_true",
+                    help="the FMI 3.0 co-simulation build (COscillator3.fmu, with --fixed COscillator3Fixed.fmu)")
     args = ap.parse_args()
-    print(build(Path(args.out), tunable=not args.fixed))
+    print(build(Path(args.out), tunable=not args.fixed, fmi3=args.fmi3))

@@ -16,6 +16,9 @@
  *     COSC_TUNABLE=1  eps is a tunable parameter (may change after initialisation)
  *     COSC_TUNABLE=0  eps is a fixed parameter
  * COSC_GUID and COSC_MODEL_IDENTIFIER name the build (build.py passes all three).
+ * The FMI 3.0 build (build.py --fmi3) compiles c_oscillator_fmi3.c, which defines COSC_MODEL_ONLY and
+ * includes this file for the model code (the variable table, rhs, integrate, value_ok): the same
+ * equations and the same RK4 steps; without COSC_MODEL_ONLY this file is the FMI 2.0 build, unchanged.
  *
  * FMI 2.0 rules followed to the letter (see README.md): a state machine per instance, every call
  * checked against it; fmi2SetReal checks the causality/variability/initial table of the standard
@@ -32,7 +35,9 @@
 #include <stdlib.h>
 #include <string.h>
 
+#ifndef COSC_MODEL_ONLY
 #include "fmi2Functions.h"
+#endif
 #include "c_oscillator_vars.h"
 
 #ifndef COSC_TUNABLE
@@ -69,6 +74,10 @@
 
 /* cross-parameter condition checked in fmi2ExitInitializationMode: RK4 resolves the oscillation */
 #define MAX_OMEGA_H 0.5
+
+/* COSC_MODEL_ONLY: only the model code above and below (value_ok, rhs, integrate) is compiled; the
+ * FMI 3.0 build (c_oscillator_fmi3.c) includes this file so, around its own FMI 3.0 interface */
+#ifndef COSC_MODEL_ONLY
 
 typedef enum {
     MODE_INSTANTIATED = 1,
@@ -226,10 +235,13 @@ static const char *set_forbidden(const Instance *S, const CoscVar *v) {
     }
 }
 
+#endif /* COSC_MODEL_ONLY */
+
 static int value_ok(const CoscVar *v, double x) {
     return isfinite(x) && x >= v->min && x <= v->max;
 }
 
+#ifndef COSC_MODEL_ONLY
 static void set_start_values(Instance *S) {
     int i;
     for (i = 0; i < COSC_N_VARS; i++) S->r[i] = COSC_VARS[i].start;
@@ -238,6 +250,7 @@ static void set_start_values(Instance *S) {
     S->stopTime = 0.0;
     S->stopTimeDefined = fmi2False;
 }
+#endif /* COSC_MODEL_ONLY */
 
 /* right-hand side: (x, v) -> (x', v') */
 static void rhs(const double *r, double x, double v, double F, double *dx, double *dv) {
@@ -274,6 +287,8 @@ static int integrate(const double *r, double h, double *x_io, double *v_io) {
     *v_io = v;
     return 0;
 }
+
+#ifndef COSC_MODEL_ONLY /* the FMI 2.0 interface, to the end of the file */
 
 static int check_vr_array(const Instance *S, const char *fn, const fmi2ValueReference vr[], size_t nvr,
                           const void *value) {
@@ -840,3 +855,5 @@ fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2Stri
     if (!S) return fmi2Error;
     return log_discard(S, "fmi2GetStringStatus: status kind %d not available", (int)s);
 }
+
+#endif /* COSC_MODEL_ONLY */
