@@ -22,7 +22,8 @@ from mkdocs.structure.files import File, Files
 log = logging.getLogger("mkdocs.hooks.shimmy")
 ROOT = Path(__file__).resolve().parent
 #: repository files published in the site, at the same relative path
-EXTRA = ["results/report.md", "results/bifurcation.png", "results/orbits.png", "results/noise_study.png"]
+EXTRA = ["results/report.md", "results/bifurcation.png", "results/orbits.png", "results/noise_study.png",
+         "results/chart.png"]
 _LINK = re.compile(r"(!?\[[^\]\n]*\]\()(<?)([^)\s>]+)(>?)((?:\s+\"[^\"]*\")?\))")
 _FENCE = re.compile(r"^(\s*)(```|~~~)")
 

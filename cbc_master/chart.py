@@ -177,6 +177,30 @@ def fold_of(ordered: list[PointRecord]) -> Fold | None:
     return Fold(tip.parameter, tip.A1, tip.A0, tip.omega, "the lowest CBC point along the branch")
 
 
+def confirmed_fold(service: EvaluationService, ordered: list[PointRecord], fold: Fold, corrector: Corrector,
+                   progress: Progress) -> tuple[Fold, PointRecord | None]:
+    """The fold no lower than a measured point: where the parabola's vertex lies below the lowest CBC
+    point, one more point is placed at the vertex's amplitude, and the fold is the lowest of the measured
+    points. Why: at a corner (the tyre's onset of full sliding) the parabola through points on both sides
+    of it dips below the branch; a smooth fold's vertex is met by the new point itself."""
+    pts = [p for p in ordered if math.isfinite(p.parameter)]
+    low = min(pts, key=lambda p: p.parameter)
+    if fold.parameter >= low.parameter:
+        return fold, None
+    c = service.cfg.continuation
+    K = corrector.harmonics
+    anchor = Anchor(low.parameter, fold.A1, low.A0, low.omega, c.anchor_time, K)
+    width = max(abs(low.parameter - fold.parameter), 1e-3 * abs(low.parameter) + 1e-9)
+    prob = Problem("parameter", low.parameter, fold.A1, 2 * width, low.A0, low.omega, anchor,
+                   service.cfg.parameter_range, K, offset=width, release=c.certificate_periods)
+    pt = solve_point(service, prob, corrector, pts, "fold vertex, ")
+    best = low if pt is None or pt.parameter >= low.parameter else pt
+    progress(f"fold vertex check: {service.cfg.parameter}=" + ("no root" if pt is None else f"{pt.parameter:.6g}")
+             + f" at A1_target={fold.A1:.4g} (parabola {fold.parameter:.6g}, lowest point {low.parameter:.6g})")
+    return Fold(best.parameter, best.A1, best.A0, best.omega,
+                "the lowest CBC point, one of them placed at the amplitude of the parabola's vertex"), pt
+
+
 def unstable_part(ordered: list[PointRecord], fold: Fold) -> list[PointRecord]:
     """The CBC points of `ordered` (along the branch) on the small-amplitude side of the fold: below its
     amplitude and not past the turn, by decreasing amplitude."""
@@ -488,6 +512,13 @@ def start_slice(run: ChartRun, value: float) -> SliceResult:
         guess = low[0].parameter if low else fold.parameter
     service, journal = _service(run, scfg, where)
     try:
+        t0, c0 = time.perf_counter(), service.cost.copy()
+        fold, extra = confirmed_fold(service, ordered, fold, run.corrector(), say)
+        res.fold = asdict(fold)
+        if extra is not None:
+            res.cost["fold"] = _stage(service.cost - c0, time.perf_counter() - t0)
+            res.fold_points = [_point_row(extra)]
+        say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method})")
         _hopf_stage(run, service, res, guess, low[0].omega if low else fold.omega, say)
     finally:
         service.close()
@@ -529,6 +560,10 @@ def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> Sli
         if fold is None:
             res.error = f"fold: {why or 'no CBC point'}"
             return res
+        fold, extra = confirmed_fold(service, points, fold, corrector, say)
+        res.cost["fold"] = _stage(service.cost - c0, time.perf_counter() - t0)
+        if extra is not None:
+            res.fold_points.append(_point_row(extra))
         res.fold = asdict(fold)
         say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method}; "
             f"{res.cost['fold']['evaluations']} evaluations)")
@@ -739,12 +774,16 @@ def chart_figure(doc: dict, path: Path, scale: float, unit: str) -> None:
         fig.colorbar(cs, ax=ax, label=f"unstable cycle amplitude A1 [{unit}] (the tolerable disturbance)")
         ax.contour(V, Qg, scale * A, levels=cs.levels, colors="k", linewidths=0.3)
     if hq:
-        ax.plot([v for _, v in hq], [q for q, _ in hq], "r-o", ms=4, label="Hopf point (CBC: small releases)")
+        ax.plot([v for _, v in hq], [q for q, _ in hq], "r-o", ms=5, mfc="none", label="Hopf point (CBC: small releases)")
     if fq:
         ax.plot([v for _, v in fq], [q for q, _ in fq], "b-s", ms=4, label="fold of cycles (CBC, tracked)")
     lin = [(s["value"], s["linear"]["V_cr"]) for s in sl if s["linear"] and "V_cr" in s["linear"]]
     if lin:
         ax.plot([v for _, v in lin], [q for q, _ in lin], "k+", ms=9, label="linear critical value (plant's own)")
+    if both:  # what each region of the plane is
+        ax.text(0.02, 0.5, "rest state stable,\nno cycle", transform=ax.transAxes, fontsize=8, va="center")
+        ax.text(0.98, 0.5, "rest state unstable:\nshimmy", transform=ax.transAxes, fontsize=8, va="center",
+                ha="right")
     st = [s for s in sl if s["start"] and s["fold"]]
     for s in st:
         ax.axhline(s["value"], color="0.5", ls=":", lw=0.8)
