@@ -477,6 +477,7 @@ class PlantFMU:
     path: Path
     unzip_dir: Path | None = None
     instance_name: str = "plant"
+    fmi3 = False  # (not a field: set from the model description in __post_init__; FMI 2.0 by default)
 
     def __post_init__(self) -> None:
         self.instance_name = f"{self.instance_name}#{next(_IDS)}"
@@ -484,7 +485,7 @@ class PlantFMU:
         self.path = Path(self.path)
         self.md = check_usable(self.path)
         #: the FMI 3.0 path (the model description's fmiVersion); only this module reads it
-        self.fmi3 = is_fmi3(self.md)
+        self.fmi3: bool = is_fmi3(self.md)
         self.variables = {v.name: (_Variable3(v) if self.fmi3 else v) for v in self.md.modelVariables}
         cs = self.md.coSimulation
         self.capabilities = Capabilities(bool(cs.canGetAndSetFMUstate), bool(cs.canSerializeFMUstate),

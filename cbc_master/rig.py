@@ -159,7 +159,8 @@ def check_rig(cfg: RigConfig, fmu: PlantFMU) -> list[str]:
         if need(name, "plant_torque", {"output", "local"}) and v[name].type != "Real":
             problems.append(f"plant_torque '{name}': type {v[name].type}, expected Real")
     # (FMI 3.0's structuralParameter: set before initialisation only, so re-instantiated at each value)
-    if need(cfg.parameter, "parameter", {"parameter", "structuralParameter"}):
+    structural = cfg.parameter in v and v[cfg.parameter].causality == "structuralParameter"
+    if need(cfg.parameter, "parameter", {"parameter", "structuralParameter"} if structural else {"parameter"}):
         var = v[cfg.parameter]
         if var.variability not in ("tunable", "fixed"):
             problems.append(f"parameter '{cfg.parameter}': variability is '{var.variability}', expected tunable "
