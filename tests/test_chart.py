@@ -185,3 +185,21 @@ def test_prediction_extrapolates_the_nearest_two_slices():
     assert p.hopf == pytest.approx(0.0) and p.fold.parameter == pytest.approx(-1.1) and p.fold.A1 == pytest.approx(1.3)
     # the branch shape: the fold at 0, the Hopf point at 1
     assert p.parameter_at(p.fold.A1) == pytest.approx(p.fold.parameter)
+
+
+def test_a_partial_chart_is_written_and_fails(c_oscillator_fmus, tmp_path):
+    """A slice whose fold lies outside the parameter range fails; the chart is written with status partial,
+    the command exits 3 naming the slice, and the other slices are kept."""
+    rig = _rig(tmp_path, c_oscillator_fmus["tunable"], **{"quick_values = [1.25, 1.5, 1.75]":
+                                                              "quick_values = [1.5, 1.75, 2.5]"})
+    r = subprocess.run([sys.executable, "-m", "cbc_master.cli", "chart", "--rig", str(rig), "--out",
+                        str(tmp_path / "out"), "--quick", "--workers", "1"], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 3, r.stderr[-2000:]
+    assert "error: 1 of 3 slices failed" in r.stderr and "b=2.5: fold:" in r.stderr
+    doc = json.loads((tmp_path / "out" / "chart.json").read_text())
+    assert doc["status"] == "partial"
+    by_value = {s["value"]: s for s in doc["slices"]}
+    assert by_value[2.5]["error"] and by_value[2.5]["hopf"] is not None  # its Hopf point was still measured
+    assert by_value[1.75]["error"] is None and by_value[1.75]["fold"]["parameter"] == pytest.approx(
+        ref.fold(b=1.75)[0], rel=0.005)
