@@ -2,9 +2,14 @@
 FMI 3.0 FMU from the same model code (docs/examples/c_oscillator: build.py --fmi3, c_oscillator_fmi3.c),
 traced with the shipped rig file and default settings: the same branch as its FMI 2.0 build (same
 equations, same RK4 steps: equal to 1e-9), within 0.5 % of shooting, serially and with a pool of 2
-workers; FMI 3.0 FMUs the master cannot drive refused by name before any work."""
+workers, killed with -9 and resumed; FMI 3.0 FMUs the master cannot drive refused by name before any work."""
 import json
+import os
 import re
+import signal
+import subprocess
+import sys
+import time
 import zipfile
 from pathlib import Path
 
@@ -30,13 +35,43 @@ def _trace(fmu: Path, out: Path, workers: int = 1) -> dict:
     return json.loads((out / "branch.json").read_text())
 
 
+class _Runs(dict):
+    """Run folders by name, each traced when first asked for (a test process traces only what its tests
+    read): the FMI 2.0 and FMI 3.0 builds serially (tunable and fixed eps), and the FMI 3.0 tunable build
+    with a pool of 2 workers."""
+
+    def __init__(self, fmi2: dict[str, Path], fmi3: dict[str, Path], tmp: Path):
+        super().__init__()
+        self.runs = {"fmi2": (fmi2["tunable"], 1), "fmi3": (fmi3["tunable"], 1), "fmi3-pool": (fmi3["tunable"], 2),
+                     "fmi2-fixed": (fmi2["fixed"], 1), "fmi3-fixed": (fmi3["fixed"], 1)}
+        self.tmp = tmp
+
+    def __missing__(self, name: str) -> Path:
+        fmu, workers = self.runs[name]
+        _trace(fmu, self.tmp / name, workers)
+        self[name] = self.tmp / name
+        return self[name]
+
+
+class _Docs(dict):
+    def __init__(self, dirs: _Runs):
+        super().__init__()
+        self.dirs = dirs
+
+    def __missing__(self, name: str) -> dict:
+        self[name] = json.loads((self.dirs[name] / "branch.json").read_text())
+        return self[name]
+
+
 @pytest.fixture(scope="module")
-def traces(c_oscillator_fmus, c_oscillator_fmi3_fmus, tmp_path_factory) -> dict[str, dict]:
-    """branch.json of the FMI 2.0 and FMI 3.0 tunable builds (serial) and of the FMI 3.0 build with a pool."""
-    tmp = tmp_path_factory.mktemp("fmi3-traces")
-    return {"fmi2": _trace(c_oscillator_fmus["tunable"], tmp / "fmi2"),
-            "fmi3": _trace(c_oscillator_fmi3_fmus["tunable"], tmp / "fmi3"),
-            "fmi3-pool": _trace(c_oscillator_fmi3_fmus["tunable"], tmp / "fmi3-pool", workers=2)}
+def trace_dirs(c_oscillator_fmus, c_oscillator_fmi3_fmus, tmp_path_factory) -> _Runs:
+    return _Runs(c_oscillator_fmus, c_oscillator_fmi3_fmus, tmp_path_factory.mktemp("fmi3-traces"))
+
+
+@pytest.fixture(scope="module")
+def traces(trace_dirs) -> _Docs:
+    """branch.json of the runs of trace_dirs, by name."""
+    return _Docs(trace_dirs)
 
 
 def _same(a: dict, b: dict) -> float:
@@ -130,7 +165,42 @@ def test_the_fmi3_trace_with_a_pool_of_two_equals_the_serial_one(traces):
     assert worst <= SAME, worst
 
 
-@pytest.mark.parametrize("which", ["fmi3", "fmi3-pool"])
+def test_the_fixed_fmi3_trace_equals_the_fixed_fmi2_trace(traces):
+    """A fixed eps: a new FMI 3.0 instance at each value, as many as the FMI 2.0 build makes."""
+    a, b = traces["fmi2-fixed"], traces["fmi3-fixed"]
+    assert _same(a, b) <= SAME
+    assert b["meta"]["parameter_path"].startswith("fixed") and b["meta"]["restarts"] == a["meta"]["restarts"] > 0
+
+
+def test_a_killed_fmi3_run_resumes_to_the_same_branch(c_oscillator_fmi3_fmus, trace_dirs, tmp_path):
+    """kill -9 in the middle of the CBC trace of the FMI 3.0 build, then --resume: the same branch as
+    the uninterrupted run, nothing evaluated twice."""
+    from test_cbc_master import branch_numbers
+
+    ref_out = trace_dirs["fmi3"]
+    n_ref = (ref_out / "journal.jsonl").read_text().count('"kind": "eval"')
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "cbc_master.cli", "trace", "--rig", str(RIG), "--fmu",
+           str(c_oscillator_fmi3_fmus["tunable"]), "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    journal = out / "journal.jsonl"
+    deadline = time.time() + 180
+    while time.time() < deadline:
+        if journal.exists() and journal.read_text().count('"kind": "eval"') >= n_ref // 2:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "branch.json").exists()
+    n_before = journal.read_text().count('"kind": "eval"')
+    r = subprocess.run(cmd + ["--resume"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert branch_numbers(out) == branch_numbers(ref_out)
+    keys = [e["key"] for e in map(json.loads, journal.read_text().splitlines()) if e["kind"] == "eval"]
+    assert len(keys) == len(set(keys)) and len(keys) > n_before
+
+
+@pytest.mark.parametrize("which", ["fmi3", "fmi3-pool", "fmi3-fixed"])
 def test_the_fmi3_branches_and_fold_match_shooting(traces, which):
     doc = traces[which]
     stable = [p for p in doc["points"] if p["branch"] == "stable-openloop"]
@@ -148,15 +218,6 @@ def test_the_fmi3_branches_and_fold_match_shooting(traces, which):
     eps_fold, A_fold = ref.fold()
     assert cbc[i_fold]["parameter"] == pytest.approx(eps_fold, rel=TOL)
     assert cbc[i_fold]["A1"] == pytest.approx(A_fold, rel=0.05)  # flat in A1 at a fold: a loose check
-
-
-def test_a_fixed_fmi3_parameter_is_re_instantiated(c_oscillator_fmi3_fmus):
-    """The fixed FMI 3.0 build: the master makes a new instance at each parameter value, as for FMI 2.0."""
-    rig = Rig(RigConfig.from_toml(RIG), c_oscillator_fmi3_fmus["fixed"])
-    try:
-        assert not rig.tunable
-    finally:
-        rig.fmu.close()
 
 
 # ---- FMI 3.0 FMUs refused before any work, by name ----------------------------------------------------
