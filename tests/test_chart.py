@@ -139,6 +139,21 @@ def test_killed_chart_resumes_to_the_same_chart(charted, tmp_path):
     assert _without_wall_times(resumed["slices"]) == _without_wall_times(doc["slices"])
 
 
+def test_a_finished_chart_is_neither_overwritten_nor_resumed_silently(charted):
+    """Into a folder that holds a chart's journals, a new chart refuses (exit 4) unless --resume or
+    --overwrite: nothing finished is lost."""
+    from cbc_master.journal import JournalError
+
+    _, out, rig = charted
+    before = (out / "chart.json").read_bytes()
+    with pytest.raises(JournalError, match="--resume"):
+        chart(rig, out, quick=True, workers=1, progress=lambda m: None)
+    assert (out / "chart.json").read_bytes() == before
+    said = []
+    again = chart(rig, out, quick=True, resume=True, workers=1, progress=said.append)  # all from the journals
+    assert _without_wall_times(again["slices"]) == _without_wall_times(json.loads(before)["slices"])
+
+
 def test_second_parameter_refused_before_work(c_oscillator_fmus, tmp_path):
     rig = _rig(tmp_path, c_oscillator_fmus["tunable"], **{'parameter = "b"': 'parameter = "damping"'})
     with pytest.raises(RigError, match="damping"):
