@@ -629,11 +629,11 @@ def linear_checks(cfg: RigConfig, values: list[float]) -> dict[float, dict | str
 
 # ---- the chart ---------------------------------------------------------------------------------------
 def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False, resume: bool = False,
-          overwrite: bool = False, workers: int = 2, scheduler: str | None = None,
+          overwrite: bool = False, workers: int = 2, scheduler: str | None = None, fmu: str | Path | None = None,
           progress: Progress = stderr_progress) -> dict:
     """Make the chart of the rig file's ``[chart]`` section into ``out`` (chart.json, chart.csv, chart.png,
-    chart.md; the slices' journals and branches in ``out/chart/``). Raises ChartFailed (after writing the
-    chart, status ``partial``) when a slice failed."""
+    chart.md; the slices' journals and branches in ``out/chart/``), with the rig file's FMU or `fmu`. Raises
+    ChartFailed (after writing the chart, status ``partial``) when a slice failed."""
     t_start = time.perf_counter()
     cfg = RigConfig.from_toml(rig_path)
     ch = cfg.file.chart
@@ -646,12 +646,19 @@ def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False
     if out.exists() and not out.is_dir():
         raise UsageProblems([f"--out {out}: is a file, expected a folder"])
     out.mkdir(parents=True, exist_ok=True)
-    if cfg.study is not None:
+    if fmu is not None:  # another build of the plant (--fmu): as given, never rebuilt
+        fmu = str(Path(fmu).resolve())
+        cfg.fmu = fmu
+    elif cfg.study is not None:
         fmu = str(ensure_fmu(cfg, progress))
     elif cfg.fmu:
         fmu = cfg.fmu
     else:
-        raise RigError([f"{rig_path}: [fmu] path missing"])
+        raise RigError([f"{rig_path}: no [fmu] path (give it there, or --fmu)"])
+    if not Path(fmu).is_file():
+        from .rig_file import FMUProblems
+
+        raise FMUProblems([f"FMU {fmu}: " + ("is a folder, expected an .fmu file" if Path(fmu).is_dir() else "not found")])
     # the slices' rig settings are checked against the FMU before any work (a second parameter the FMU
     # does not have, or cannot take as a start value, is refused by name here)
     from .fmu import PlantFMU

@@ -154,7 +154,7 @@ def _chart(args) -> int:
 
     with _display(args, "chart", total=_chart_slices(args), unit="slices", unit_done=_slice_done) as live:
         doc = chart(args.rig, args.out, quick=args.quick, resume=args.resume, overwrite=args.overwrite,
-                    workers=args.workers, scheduler=args.scheduler, progress=live.log)
+                    workers=args.workers, scheduler=args.scheduler, fmu=args.fmu, progress=live.log)
     print(f"chart done in {doc['wall_time']:.0f} s: {len(doc['slices'])} slices; {args.out}/chart.png, "
           f"{args.out}/chart.json")
     return 0
@@ -257,6 +257,7 @@ def build_parser(rig_default: str | None = None) -> argparse.ArgumentParser:
     _progress_options(n)
     h = sub.add_parser("chart", help="the stability chart over a second parameter, slice by slice: Hopf and fold "
                                      "curves and the unstable cycle's amplitude (the rig's [chart])")
+    h.add_argument("--fmu", help="plant FMU (default: [fmu] path of the rig file, built by its [study] when missing)")
     h.add_argument("--rig", default=rig_default, help="rig file with a [chart] section (default: the tyre's)")
     h.add_argument("--out", default="results", help="output folder (default: results; slices in OUT/chart/)")
     h.add_argument("--quick", action="store_true", help="the rig file's [chart] quick_values")

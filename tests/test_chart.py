@@ -218,3 +218,15 @@ def test_a_partial_chart_is_written_and_fails(c_oscillator_fmus, tmp_path):
     assert by_value[2.5]["error"] and by_value[2.5]["hopf"] is not None  # its Hopf point was still measured
     assert by_value[1.75]["error"] is None and by_value[1.75]["fold"]["parameter"] == pytest.approx(
         ref.fold(b=1.75)[0], rel=0.005)
+
+
+def test_fixed_parameter_build_and_curves_only(c_oscillator_fmus, tmp_path):
+    """The build whose bifurcation parameter is fixed (a new instance at each value), given by --fmu, with
+    robustness = false: the Hopf and fold curves alone, still against shooting, and no branch traced down."""
+    rig = _rig(tmp_path, c_oscillator_fmus["tunable"], extra="robustness = false\n")
+    doc = chart(rig, tmp_path / "out", quick=True, workers=1, fmu=c_oscillator_fmus["fixed"], progress=lambda m: None)
+    assert doc["status"] == "ok"
+    for s in doc["slices"]:
+        assert s["fold"]["parameter"] == pytest.approx(ref.fold(b=s["value"])[0], rel=0.005)
+        assert abs(s["hopf"]["parameter"]) <= 1.3e-3
+        assert "branch" not in s["cost"]  # (its branch: only the fold tracking's own points below the fold)
