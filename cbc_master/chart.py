@@ -76,6 +76,13 @@ def release_rate(service: EvaluationService, parameter: float, amplitude: float,
     return growth_rate(r, skip=skip), (r.omega if math.isfinite(r.omega) and r.omega > 0 else omega)
 
 
+def _sign_change(rates: list[tuple[float, float]], guess: float):
+    """The neighbouring pair of measured (parameter, rate) whose rates differ in sign nearest `guess`, or None."""
+    pts = sorted((p, g) for p, g in rates if math.isfinite(g))
+    pairs = [(x, y) for x, y in zip(pts, pts[1:]) if x[1] * y[1] <= 0 and x[0] < y[0]]
+    return min(pairs, key=lambda xy: abs(0.5 * (xy[0][0] + xy[1][0]) - guess), default=None)
+
+
 def hopf_point(service: EvaluationService, guess: float, omega: float, amplitude: float, periods: float,
                width: float, tolerance: float, progress: Progress = lambda m: None) -> tuple[HopfPoint | None, str]:
     """The parameter where the growth rate of small released oscillations changes sign, by regula falsi
@@ -99,9 +106,12 @@ def hopf_point(service: EvaluationService, guess: float, omega: float, amplitude
     fa, fb = rate(a), rate(b)
     for _ in range(8):  # widen towards the root the two rates extrapolate to until their signs differ
         if not (math.isfinite(fa) and math.isfinite(fb)):
-            return None, (f"no growth rate measured near {service.cfg.parameter}={guess:.5g} (a release gave fewer "
-                          "than three periods: raise [chart] hopf_periods)")
-        if fa * fb <= 0:
+            return None, (f"no growth rate measured near {service.cfg.parameter}={guess:.5g}: a release gave fewer "
+                          "than three periods (the oscillation did not persist): lower [chart] hopf_amplitude into "
+                          "the linear regime, or raise hopf_periods")
+        change = _sign_change(rates, guess)
+        if change is not None:  # (between any two parameters measured so far, the one nearest the guess)
+            (a, fa), (b, fb) = change
             break
         root = a - fa * (b - a) / (fb - fa) if fb != fa else 0.5 * (a + b)
         h *= 2.0
@@ -112,9 +122,12 @@ def hopf_point(service: EvaluationService, guess: float, omega: float, amplitude
         a, b = na, nb
         fa, fb = rate(a), rate(b)
         progress(f"Hopf search: growth rates {fa:+.3g} / {fb:+.3g} 1/s at {service.cfg.parameter}={a:.5g} / {b:.5g}")
-    if not fa * fb <= 0:
+    change = _sign_change(rates, guess)
+    if change is None:
+        lo_m, hi_m = min(p for p, _ in rates), max(p for p, _ in rates)
         return None, (f"the growth rate of small oscillations kept its sign over {service.cfg.parameter} in "
-                      f"[{a:.5g}, {b:.5g}] (rates {fa:+.3g} / {fb:+.3g} 1/s): no Hopf point found there")
+                      f"[{lo_m:.5g}, {hi_m:.5g}] ({len(rates)} releases): no Hopf point found there")
+    (a, fa), (b, fb) = change
     x, side = 0.5 * (a + b), 0
     scale = max(abs(a), abs(b), 1e-3 * (hi_r - lo_r))  # (a Hopf point at zero: relative to the range)
     for _ in range(40):  # Illinois: the end kept twice in a row has its rate halved (no stalling end)
@@ -154,15 +167,28 @@ class Fold:
     method: str
 
 
+#: a CBC point whose held orbit is further than this fraction of A1 from its target did not converge (a
+#: mesh fallback, an invasive hold): it neither places nor turns a fold
+CONVERGED = 0.02
+
+
+def converged(p: PointRecord) -> bool:
+    """Is the point a solution of the zero problem (its held orbit at its target)?"""
+    return abs(p.A1_target - p.A1) <= CONVERGED * abs(p.A1) if math.isfinite(p.A1_target) else True
+
+
 def fold_of(ordered: list[PointRecord]) -> Fold | None:
-    """The fold of the CBC points `ordered` along the branch (None without points). Why the parabola only
+    """The fold of the converged CBC points `ordered` along the branch: the lowest, with converged points on
+    both sides of it (None where there is none: the branch did not turn there). Why the parabola only
     between the neighbours: a smooth fold is a parabola in A1, which three points place better than the
     lowest of them; a corner (the tyre's full-sliding onset) is not, and there the lowest point stands."""
-    pts = [p for p in ordered if math.isfinite(p.parameter) and math.isfinite(p.A1)]
+    pts = [p for p in ordered if math.isfinite(p.parameter) and math.isfinite(p.A1) and converged(p)]
     if not pts:
         return None
     i = int(np.argmin([p.parameter for p in pts]))
     tip = pts[i]
+    if not 0 < i < len(pts) - 1:  # the turn is not seen by converged points on both sides: no fold here
+        return None
     if 0 < i < len(pts) - 1:
         a, c = pts[i - 1], pts[i + 1]
         A = np.array([a.A1, tip.A1, c.A1])
@@ -519,6 +545,14 @@ def start_slice(run: ChartRun, value: float) -> SliceResult:
             res.cost["fold"] = _stage(service.cost - c0, time.perf_counter() - t0)
             res.fold_points = [_point_row(extra)]
         say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method})")
+        down = meta.get("stop_reasons", {}).get("down", "")
+        if run.settings.robustness and len(below) >= 2 and " left [" in down:
+            # the trace's descent ended at its [openloop] window: the map needs the branch down to A1_min
+            t1, c1 = time.perf_counter(), service.cost.copy()
+            new, why = trace_down(service, below, run.corrector(), say)
+            res.cost["branch"] = _stage(service.cost - c1, time.perf_counter() - t1)
+            say(f"branch down beyond the trace's window: {why}")
+            res.branch = [_point_row(p) for p in below + new]
         _hopf_stage(run, service, res, guess, low[0].omega if low else fold.omega, say)
     finally:
         service.close()
@@ -558,7 +592,7 @@ def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> Sli
         res.fold_points = [_point_row(p) for p in points]
         fold = fold_of(points) if not why else None
         if fold is None:
-            res.error = f"fold: {why or 'no CBC point'}"
+            res.error = f"fold: {why or 'the branch did not turn among its converged CBC points'}"
             return res
         fold, extra = confirmed_fold(service, points, fold, corrector, say)
         res.cost["fold"] = _stage(service.cost - c0, time.perf_counter() - t0)
@@ -613,11 +647,13 @@ def linear_checks(cfg: RigConfig, values: list[float]) -> dict[float, dict | str
         return {}
     base = Path(cfg.source).parent
     procs = {}
+    out: dict[float, dict | str] = {}
     for v in values:
         args = [expand_placeholders(a.replace("{value}", repr(float(v))), base) for a in cmd]
-        procs[v] = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                    cwd=base)
-    out: dict[float, dict | str] = {}
+        try:
+            procs[v] = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=base)
+        except OSError as e:  # no such program, not executable
+            out[v] = f"{args[0]}: {e.strerror or e}"
     for v, p in procs.items():
         so, se = p.communicate()
         try:
@@ -666,11 +702,18 @@ def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False
 
     desc = PlantFMU(fmu, instance_name="chart-check")
     try:
-        problems = check_rig(slice_config(cfg, ch.parameter, ch.start_value), desc)
+        var = desc.variables.get(ch.parameter)
+        problems = []
+        if var is not None and var.causality not in ("parameter", "structuralParameter"):
+            problems.append(f"[chart] parameter={ch.parameter!r}: causality is '{var.causality}', expected parameter "
+                            "(the second parameter is a parameter of the plant, set before initialisation)")
+        for v in values:  # every slice's start values against the FMU (its declared range among them)
+            problems += [f"[chart] values: {ch.parameter}={v:g}: {p}"
+                         for p in check_rig(slice_config(cfg, ch.parameter, v), desc)]
     finally:
         desc.close()
     if problems:
-        raise RigError([f"[chart] parameter={ch.parameter!r}: {p}" for p in problems])
+        raise RigError(list(dict.fromkeys(problems)))
     mode = "resume" if resume else ("overwrite" if overwrite else "new")
     corrector = cfg.continuation.corrector
     run = ChartRun(cfg, fmu, out / "chart", mode, workers, scheduler, corrector, progress)
@@ -697,6 +740,9 @@ def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False
     for s in results:
         lv = linear.get(s.value)
         s.linear = lv if isinstance(lv, dict) else ({"error": lv} if lv else None)
+        if isinstance(lv, str) or (isinstance(lv, dict) and "V_cr" not in lv):
+            progress(f"warning: [chart] critical_command at {ch.parameter}={s.value:g} gave no V_cr "
+                     f"(the independent check is missing): {lv if isinstance(lv, str) else sorted(lv)}")
     doc = chart_document(cfg, results, quick, time.perf_counter() - t_start)
     write_chart(out, cfg, doc)
     progress(f"chart written to {out / 'chart.json'} ({doc['status']}) in {doc['wall_time']:.0f} s")
@@ -713,7 +759,9 @@ def chart_document(cfg: RigConfig, results: list[SliceResult], quick: bool, wall
     for s in slices:
         lin, hopf = s["linear"], s["hopf"]
         if lin and "V_cr" in lin and hopf:
-            s["hopf_vs_linear"] = hopf["parameter"] / lin["V_cr"] - 1.0
+            s["hopf_minus_linear"] = hopf["parameter"] - lin["V_cr"]
+            if lin["V_cr"] != 0:
+                s["hopf_vs_linear"] = hopf["parameter"] / lin["V_cr"] - 1.0
     cost = {}
     for stage in ("trace", "hopf", "fold", "branch"):
         c = [s["cost"][stage] for s in slices if stage in s["cost"]]
@@ -751,7 +799,7 @@ def amplitude_grid(doc: dict, n: int = 60) -> tuple[np.ndarray, np.ndarray, np.n
     rows = []
     for s in doc["slices"]:
         h, f, b = s["hopf"], s["fold"], s["branch"]
-        if not (h and f and len(b) >= 2):
+        if not (h and f and len(b) >= 2 and (s["start"] or "branch" in s["cost"])):  # a traced branch only
             continue
         pts = sorted([(f["parameter"], f["A1"])] + [(x["parameter"], x["A1"]) for x in b] + [(h["parameter"], 0.0)])
         V = np.linspace(f["parameter"], h["parameter"], n)
@@ -778,22 +826,28 @@ def chart_figure(doc: dict, path: Path, scale: float, unit: str) -> None:
     if grid is not None:
         V, Qg, A = grid
         cs = ax.contourf(V, Qg, scale * A, levels=12, cmap="viridis", alpha=0.85)
-        fig.colorbar(cs, ax=ax, label=f"unstable cycle amplitude A1 [{unit}] (the tolerable disturbance)")
+        fig.colorbar(cs, ax=ax, label="unstable cycle amplitude A1" + (f" [{unit}]" if unit else "")
+                     + " (the tolerable disturbance)")
         ax.contour(V, Qg, scale * A, levels=cs.levels, colors="k", linewidths=0.3)
     if hq:
         ax.plot([v for _, v in hq], [q for q, _ in hq], "r-o", ms=5, mfc="none", label="Hopf point (CBC: small releases)")
     if fq:
-        ax.plot([v for _, v in fq], [q for q, _ in fq], "b-s", ms=4, label="fold of cycles (CBC, tracked)")
+        ax.plot([v for _, v in fq], [q for q, _ in fq], "b-s", ms=4, label="fold of cycles (CBC)")
     lin = [(s["value"], s["linear"]["V_cr"]) for s in sl if s["linear"] and "V_cr" in s["linear"]]
     if lin:
         ax.plot([v for _, v in lin], [q for q, _ in lin], "k+", ms=9, label="linear critical value (plant's own)")
     if both:  # what each region of the plane is
         ax.text(0.02, 0.5, "rest state stable,\nno cycle", transform=ax.transAxes, fontsize=8, va="center")
-        ax.text(0.98, 0.5, "rest state unstable:\nshimmy", transform=ax.transAxes, fontsize=8, va="center",
-                ha="right")
+        ax.text(0.99, 0.5, "rest state\nunstable", transform=ax.transAxes, fontsize=8, va="center", ha="right")
     st = [s for s in sl if s["start"] and s["fold"]]
     for s in st:
         ax.axhline(s["value"], color="0.5", ls=":", lw=0.8)
+    for i, s in enumerate(x for x in sl if x["error"]):
+        ax.axhline(s["value"], color="r", ls="--", lw=0.8, label="slice failed (chart.json says why)" if i == 0 else None)
+    xs = [v for _, v in hq + fq]
+    if xs:  # room beyond the Hopf curve, where the rest state is unstable
+        lo, hi = min(xs), max(xs)
+        ax.set_xlim(lo - 0.05 * (hi - lo), hi + 0.12 * (hi - lo))
     ax.set_xlabel(P)
     ax.set_ylabel(Q)
     ax.set_title(f"stability chart in ({P}, {Q}) by control-based continuation", fontsize=10)
@@ -814,19 +868,23 @@ def chart_markdown(doc: dict, scale: float, unit: str) -> str:
              f"{doc['start_value']:g} traced in full) and the unstable branch below the fold. Status: "
              f"**{doc['status']}**, wall time {doc['wall_time']:.0f} s. Figure: `chart.png`; data: `chart.json`, "
              "`chart.csv`.", "",
-             f"| {Q} | Hopf {P} | linear {P}_cr | Hopf vs linear | fold {P} | fold A1 | lowest A1 | evaluations | "
-             "simulated s |", "|---|---|---|---|---|---|---|---|---|"]
+             f"| {Q} | Hopf {P} | linear {P}_cr | Hopf vs linear | fold {P} | fold A1 | lowest A1 of the branch | "
+             "evaluations | simulated s | note |", "|---|---|---|---|---|---|---|---|---|---|"]
     for s in doc["slices"]:
         h, fo, lin = s["hopf"] or {}, s["fold"] or {}, s["linear"] or {}
         ev = sum(c["evaluations"] for c in s["cost"].values())
         sim = sum(c["sim_time"] for c in s["cost"].values())
         low = min((b["A1"] for b in s["branch"]), default=math.nan)
         rel = s.get("hopf_vs_linear")
+        if rel is None and s.get("hopf_minus_linear") is not None:  # (a linear value of zero)
+            rel_text = f"{s['hopf_minus_linear']:+.3g}"
+        else:
+            rel_text = "n/a" if rel is None else f"{100 * rel:+.3f} %"
         lines.append(f"| {s['value']:g}{' (full trace)' if s['start'] else ''} | {f(h.get('parameter'), 6)} | "
-                     f"{f(lin.get('V_cr'), 6)} | {'n/a' if rel is None else f'{100 * rel:+.3f} %'} | "
+                     f"{f(lin.get('V_cr'), 6)} | {rel_text} | "
                      f"{f(fo.get('parameter'), 6)} | {f(scale * fo['A1'], 4) if fo else 'n/a'} {unit} | "
-                     f"{f(scale * low, 3)} {unit} | {ev} | {sim:.0f} |"
-                     + (f" failed: {s['error']}" if s["error"] else ""))
+                     f"{f(scale * low, 3)} {unit} | {ev} | {sim:.0f} | "
+                     + (f"failed: {s['error']}".replace("|", "/") if s["error"] else "") + " |")
     c = doc["cost_per_slice"]
     lines += ["", "Cost per slice (mean): " + "; ".join(
         f"{k} {v['evaluations']:.1f} evaluations, {v['sim_time']:.0f} s simulated ({v['slices']} slices)"

@@ -115,6 +115,21 @@ def start_workers(cfg: RigConfig, fmu_path: str | Path, workers: int) -> None:
         pool.submit(_warm_worker, cfg, str(fmu_path), unzip_dir)
 
 
+_CLIENTS: dict[str, object] = {}
+_CLIENTS_LOCK = threading.Lock()
+
+
+def _shared_client(address: str, client_class):
+    """One Dask client per scheduler address and process, shared by its services and closed at exit. Why: a
+    chart runs two chains of services at once, in threads; a service that closed its own client at its end
+    while another waited on its futures left that one waiting for ever."""
+    with _CLIENTS_LOCK:
+        client = _CLIENTS.get(address)
+        if client is None or getattr(client, "status", "") in ("closing", "closed"):
+            client = _CLIENTS[address] = client_class(address)
+        return client
+
+
 _DEAD: list[str] = []  # the signals the workers of replaced broken pools died of
 
 
@@ -153,6 +168,13 @@ def close_pools() -> None:
         pool.shutdown(wait=True, cancel_futures=True)
     _POOLS.clear()
     _WARMED.clear()
+    with _CLIENTS_LOCK:
+        for client in _CLIENTS.values():
+            try:
+                client.close(timeout=5)
+            except Exception:  # a scheduler already gone: nothing to close
+                pass
+        _CLIENTS.clear()
 
 
 def _chain_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, fn, args: tuple):
@@ -284,7 +306,7 @@ class EvaluationService:
                 raise ServiceSetupError("--scheduler needs the optional dependency: "
                                         "pip install 'shimmy-cbc[cluster]'") from e
             try:
-                self._client = Client(scheduler)
+                self._client = _shared_client(scheduler, Client)
             except (OSError, ValueError, TypeError) as e:  # unreachable, timed out, not an address
                 raise ServiceSetupError(f"--scheduler {scheduler}: no Dask scheduler there ({e}); start one "
                                         "(dask scheduler) and give its address, or run without --scheduler") from e
@@ -423,5 +445,4 @@ class EvaluationService:
             f.cancel()
         self._ahead.clear()
         self._pool = None  # the pool is shared by the services of this process (see _shared_pool)
-        if self._client is not None:
-            self._client.close()
+        self._client = None  # so is the Dask client (see _shared_client)

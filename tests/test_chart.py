@@ -165,11 +165,15 @@ def test_second_parameter_refused_before_work(c_oscillator_fmus, tmp_path):
     ({"values = [1.0, 1.25, 1.5, 1.75]": "values = [1.0, 1.5, 1.25]"}, "must be increasing"),
     ({"start_value = 1.5 ": "start_value = 1.6 "}, "start_value=1.6 must be one of values"),
     ({'parameter = "b" ': 'parameter = "eps" '}, "is the bifurcation parameter"),
+    ({'parameter = "b" ': 'parameter = "pos" '}, "causality is 'output', expected parameter"),
+    ({"values = [1.0, 1.25, 1.5, 1.75]": "values = [-1.0, 1.0, 1.5]"}, r"\[chart\] values: b=-1"),
 ])
 def test_chart_settings_refused_by_key(c_oscillator_fmus, tmp_path, change, message):
+    """Refused before any work: nothing is written (no slice is traced first)."""
     rig = _rig(tmp_path, c_oscillator_fmus["tunable"], **change)
     with pytest.raises(RigError, match=message):
         chart(rig, tmp_path / "out", workers=1, progress=lambda m: None)
+    assert not (tmp_path / "out" / "chart").exists()
 
 
 def _pt(V: float, A: float) -> PointRecord:
@@ -230,3 +234,25 @@ def test_fixed_parameter_build_and_curves_only(c_oscillator_fmus, tmp_path):
         assert s["fold"]["parameter"] == pytest.approx(ref.fold(b=s["value"])[0], rel=0.005)
         assert abs(s["hopf"]["parameter"]) <= 1.3e-3
         assert "branch" not in s["cost"]  # (its branch: only the fold tracking's own points below the fold)
+
+
+def test_hopf_bracket_keeps_every_sign_change_measured():
+    from cbc_master.chart import _sign_change
+
+    # the widening measured -0.333 (rate < 0) and -0.056 (> 0) in two different rounds: that pair brackets
+    rates = [(-0.6, -2.0), (-0.5, -1.0), (-0.333, -0.4), (-0.056, 0.3), (0.2, 0.1), (0.3, -0.2)]
+    (a, fa), (b, fb) = _sign_change(rates, -0.3)
+    assert (a, b) == (-0.333, -0.056) and fa < 0 < fb
+    assert _sign_change([(0.0, 1.0), (1.0, 2.0)], 0.5) is None
+
+
+def test_a_linear_value_of_zero_is_compared_by_difference(c_oscillator_fmus, tmp_path):
+    from cbc_master.chart import chart_document, chart_markdown
+    from cbc_master.rig import RigConfig
+
+    cfg = RigConfig.from_toml(C_EXAMPLE / "c_oscillator.rig.toml")
+    s = SliceResult(1.5, True, hopf={"parameter": -1e-6, "omega": 5.0},
+                    fold={"parameter": -0.67, "A1": 1.13, "A0": 0.0, "omega": 4.8}, linear={"V_cr": 0.0})
+    doc = chart_document(cfg, [s], False, 1.0)
+    assert doc["slices"][0]["hopf_minus_linear"] == -1e-6 and "hopf_vs_linear" not in doc["slices"][0]
+    assert "| -1e-06 |" in chart_markdown(doc, 1.0, "m")
