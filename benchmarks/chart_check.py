@@ -139,7 +139,7 @@ def _bracket(job: tuple[str, float, float, float]) -> dict:
     CBC fold is 1.16258). After the staircase every jump is at most 0.5 % and halves from there.
     """
     from tyre_caster import ParameterError, PlantError, TyreParameters
-    from tyre_caster.fold import run_cycle
+    from tyre_caster.fold import _alive
 
     name, value, V_fold, rel_tol = job
     t0, T = time.perf_counter(), 40.0
@@ -155,9 +155,9 @@ def _bracket(job: tuple[str, float, float, float]) -> dict:
             V -= STAIR * V_fold
             if V < GONE * V_fold:
                 return {"error": f"the cycle survives at {GONE:g}x the chart's fold (V = {V + STAIR * V_fold:.5f})"}
-            c = run_cycle(params, V, state, T, 1.5)
+            alive, c = _alive(params, V, state, A_ref, T)  # fold_bracket's own trial and criterion
             runs += 1
-            if c.amplitude > 0.5 * A_ref:
+            if alive:
                 hi, state = V, c.state
             else:
                 lo = V
@@ -166,9 +166,9 @@ def _bracket(job: tuple[str, float, float, float]) -> dict:
                              f"the open-loop fold is more than {100 * (ALIVE - STAIR - 1):.1f} % above the chart's"}
         while hi - lo > rel_tol * V_fold * (1 + 1e-9):
             mid = 0.5 * (hi + lo)
-            c = run_cycle(params, mid, state, T, 1.5)
+            alive, c = _alive(params, mid, state, A_ref, T)
             runs += 1
-            if c.amplitude > 0.5 * A_ref:
+            if alive:
                 hi, state = mid, c.state
             else:
                 lo = mid

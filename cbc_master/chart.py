@@ -28,6 +28,7 @@ import math
 import subprocess
 import time
 from concurrent.futures import ThreadPoolExecutor
+from threading import Thread
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -526,12 +527,10 @@ def start_slice(run: ChartRun, value: float) -> SliceResult:
     ordered = branch_order(points)
     fold = fold_of(ordered)
     if fold is None:
-        res.error = "trace: no CBC point"
+        res.error = "trace: the branch did not turn among its converged CBC points"
         return res
-    res.fold = asdict(fold)
     below = unstable_part(ordered, fold)
     res.branch = [_point_row(p) for p in below]
-    say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method})")
     low = sorted(below, key=lambda p: p.A1)[:4]
     guess, _ = extrapolate_to_zero_amplitude([p.A1 for p in low], [p.parameter for p in low])
     if not math.isfinite(guess):
@@ -602,6 +601,7 @@ def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> Sli
         say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method}; "
             f"{res.cost['fold']['evaluations']} evaluations)")
         below = unstable_part(points, fold)
+        tracked = len(below)  # (of the fold tracking's own points: in `points` already)
         if run.settings.robustness and len(below) >= 2:
             t0, c0 = time.perf_counter(), service.cost.copy()
             new, why = trace_down(service, below, corrector, say)
@@ -609,7 +609,7 @@ def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> Sli
             say(f"branch down: {why}")
             below = below + new
         res.branch = [_point_row(p) for p in below]
-        write_branch(points + below[len(unstable_part(points, fold)):], where, "branch",
+        write_branch(points + below[tracked:], where, "branch",
                      {"slice": {name: value}, "hopf": res.hopf, "fold": res.fold})
     finally:
         service.close()
@@ -717,10 +717,9 @@ def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False
     mode = "resume" if resume else ("overwrite" if overwrite else "new")
     corrector = cfg.continuation.corrector
     run = ChartRun(cfg, fmu, out / "chart", mode, workers, scheduler, corrector, progress)
-    start_workers(slice_config(cfg, ch.parameter, ch.start_value), fmu, workers) if scheduler is None else None
+    if scheduler is None:
+        start_workers(slice_config(cfg, ch.parameter, ch.start_value), fmu, workers)
     linear: dict = {}
-    from threading import Thread
-
     lin_thread = Thread(target=lambda: linear.update(linear_checks(cfg, values)), daemon=True)
     lin_thread.start()
     progress(f"chart: {len(values)} slices of {ch.parameter} in [{values[0]:g}, {values[-1]:g}], first at "

@@ -62,9 +62,8 @@ def small_reference_run(hopf_fmu, tmp_path_factory) -> tuple[Path, Path]:
 C_EXAMPLE = ROOT / "docs" / "examples" / "c_oscillator"
 
 
-@pytest.fixture(scope="session")
-def c_oscillator_fmus(tmp_path_factory) -> dict[str, Path]:
-    """The plain-C example plant, {'tunable': path, 'fixed': path}, compiled once with the system cc."""
+def _c_example_builder():
+    """docs/examples/c_oscillator/build.py as a module (skips the test without a C compiler)."""
     import importlib.util
     import shutil
 
@@ -74,6 +73,13 @@ def c_oscillator_fmus(tmp_path_factory) -> dict[str, Path]:
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod  # (dataclasses look their module up while the file executes)
     spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="session")
+def c_oscillator_fmus(tmp_path_factory) -> dict[str, Path]:
+    """The plain-C example plant, {'tunable': path, 'fixed': path}, compiled once with the system cc."""
+    mod = _c_example_builder()
     out = tmp_path_factory.mktemp("c_oscillator")
     return {"tunable": mod.build(out, tunable=True), "fixed": mod.build(out, tunable=False)}
 
@@ -111,14 +117,6 @@ def spread(points: list, k: int) -> list:
 def c_oscillator_fmi3_fmus(tmp_path_factory) -> dict[str, Path]:
     """The plain-C example plant built as FMI 3.0 co-simulation FMUs from the same model code
     (build.py --fmi3), {'tunable': path, 'fixed': path}, compiled once with the system cc."""
-    import importlib.util
-    import shutil
-
-    if shutil.which("cc") is None:
-        pytest.skip("no C compiler (cc) on PATH: the C example FMU (docs/examples/c_oscillator) cannot be built")
-    spec = importlib.util.spec_from_file_location("c_oscillator_build", C_EXAMPLE / "build.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # (dataclasses look their module up while the file executes)
-    spec.loader.exec_module(mod)
+    mod = _c_example_builder()
     out = tmp_path_factory.mktemp("c_oscillator_fmi3")
     return {"tunable": mod.build(out, tunable=True, fmi3=True), "fixed": mod.build(out, tunable=False, fmi3=True)}
