@@ -16,7 +16,9 @@ trials (tyre_caster.fold: continuation downwards in V from the settled cycle at 
 difference to the bracket's midpoint, criterion ``--fold-tol``, default 0.3 %). Why a staircase and
 not fold_bracket's own first jump to the middle of the bracket: see ``_bracket``. A slice whose hopf
 or fold is null fails its row.
-Prints a markdown table with PASS/FAIL per row; exit status 1 if any check fails, 2 on a bad file or option.
+Prints a markdown table with PASS/FAIL per row, or NOT COMPARABLE for a fold whose open-loop motion at the
+bracket's top is not a periodic orbit (see attractor_spread); exit status 1 if any check fails, 2 on a bad
+file or option.
 
 The top cycle is reached from a kick at 1.1x the linear critical speed in steps of 5 % (see _top_cycle).
 Measured (staircase from two chart folds each): l = 0.06: 0.89294 / 0.89278; l = 0.075: 1.15988 / 1.15990
@@ -42,6 +44,8 @@ HOPF_TOL, FOLD_TOL, BRACKET_TOL = 1e-3, 3e-3, 5e-4
 ALIVE, GONE = 1.04, 0.97  # the open-loop fold is looked for between these multiples of the chart's fold
 STAIR = 0.005             # staircase step from ALIVE downwards, relative to V (see _bracket)
 A_MIN = 1e-3              # [rad] the cycle at the top must be a large one (not the rest state)
+PERIODIC = 0.03           # peak spread (max - min of the last 40 peaks of psi, / their mean) above which the
+                          # open-loop attractor at the bracket is not a periodic orbit (see attractor_spread)
 
 
 class ChartError(ValueError):
@@ -127,6 +131,34 @@ def _top_cycle(params, V_top: float):
     return run_cycle(params, V_top, state, 0.0, 3.0)  # settled: record 3 s more for A_ref
 
 
+def attractor_spread(params, V: float, state, T: float = 30.0, peaks: int = 40) -> float:
+    """How far the open-loop attractor at V (run T s on from ``state``) is from a periodic orbit: the spread
+    of its last `peaks` maxima of psi relative to their mean (nan with fewer maxima).
+
+    Why: the open-loop bisection finds where the attractor the belt carries down in speed disappears. That is
+    the fold of cycles only if the attractor is the stable periodic orbit. Measured on the tyre: at l = 0.075,
+    V = 1.17 (0.6 % above its fold) 1.3 %, at l = 0.11, V = 2.46: 0.007 %, at l = 0.06, V = 1.05: 0.09 %, but
+    V = 0.95: 11 % and V = 0.897: 6.5 %: there the cycle has lost its stability above the fold and the belt
+    carries a modulated motion whose disappearance (a crisis) the bisection brackets, not the fold of cycles,
+    which a CBC trace finds lower (the unstable cycles it holds there have a non-invasive control)."""
+    import numpy as np
+
+    from tyre_caster import TyreCasterPlant
+
+    pl = TyreCasterPlant(params)
+    pl.set_state(state)
+    pl.set_speed(V)
+    h = pl.params.step
+    psi = np.empty(int(round(T / h)))
+    for i in range(psi.size):
+        pl.step(h)
+        psi[i] = pl.psi
+    top = [psi[i] for i in range(1, psi.size - 1) if psi[i - 1] < psi[i] >= psi[i + 1]][-peaks:]
+    if len(top) < peaks:
+        return math.nan
+    return float((max(top) - min(top)) / np.mean(top))
+
+
 def _bracket(job: tuple[str, float, float, float]) -> dict:
     """The open-loop fold between 1.04x and 0.97x of the chart's fold, bracketed to rel_tol of V.
 
@@ -172,9 +204,10 @@ def _bracket(job: tuple[str, float, float, float]) -> dict:
                 hi, state = mid, c.state
             else:
                 lo = mid
+        spread = attractor_spread(params, hi, state)
     except (ParameterError, PlantError) as e:
         return {"error": str(e)}
-    return {"alive": hi, "gone": lo, "runs": runs, "wall": time.perf_counter() - t0}
+    return {"alive": hi, "gone": lo, "runs": runs, "spread": spread, "wall": time.perf_counter() - t0}
 
 
 def check(doc: dict, *, fold: bool = True, chosen: list[float] | None = None, hopf_tol: float = HOPF_TOL,
@@ -230,9 +263,17 @@ def check(doc: dict, *, fold: bool = True, chosen: list[float] | None = None, ho
         row["reference"] = 0.5 * (b["alive"] + b["gone"])
         row["rel"] = row["chart"] / row["reference"] - 1
         row["ok"] = abs(row["rel"]) <= fold_tol
-        note = f"bracket [{b['gone']:.5f}, {b['alive']:.5f}], {b['runs']} runs, {b['wall']:.0f} s"
+        note = (f"bracket [{b['gone']:.5f}, {b['alive']:.5f}], {b['runs']} runs, {b['wall']:.0f} s; peak spread of "
+                f"the open-loop attractor at its top {100 * b['spread']:.2g} %")
+        if not b["spread"] <= PERIODIC:  # (nan included: no periodic motion seen at all)
+            row["ok"] = None
+            note += (f" (> {100 * PERIODIC:g} %: not a periodic orbit; the bracket is where that motion disappears, "
+                     "not the fold of cycles: not comparable)")
         row["note"] = f"{row['note']}; {note}" if row["note"] else note
     return rows + frows
+
+
+VERDICT = {True: "PASS", False: "FAIL", None: "NOT COMPARABLE"}
 
 
 def table(doc: dict, rows: list[dict]) -> str:
@@ -244,7 +285,7 @@ def table(doc: dict, rows: list[dict]) -> str:
         num = (lambda x: "-" if x is None else f"{x:.6f}")
         rel = "-" if r["rel"] is None else f"{100 * r['rel']:+.4f} %"
         out.append(f"| {r['check']} ({ref}) | {r['value']:g} | {num(r['chart'])} | {num(r['reference'])} | {rel} | "
-                   f"{100 * r['criterion']:g} % | {'PASS' if r['ok'] else 'FAIL'} | {r['note']} |")
+                   f"{100 * r['criterion']:g} % | {VERDICT[r['ok']]} | {r['note']} |")
     return "\n".join(out)
 
 
@@ -275,8 +316,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"chart {a.chart}: {doc['parameter']} over {doc['second_parameter']}, {len(doc['slices'])} slices\n")
     print(table(doc, rows))
-    failed = [r for r in rows if not r["ok"]]
-    print(f"\n{len(rows) - len(failed)} of {len(rows)} checks passed" + (f"; {len(failed)} FAILED" if failed else ""))
+    failed = [r for r in rows if r["ok"] is False]
+    apart = [r for r in rows if r["ok"] is None]
+    print(f"\n{len(rows) - len(failed) - len(apart)} of {len(rows)} checks passed" + (f"; {len(failed)} FAILED" if failed else "")
+          + (f"; {len(apart)} not comparable (the reference is not the fold there)" if apart else ""))
     return 1 if failed else 0
 
 

@@ -25,6 +25,7 @@ import csv
 import io
 import json
 import math
+import os
 import subprocess
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -278,6 +279,9 @@ class SliceResult:
     linear: dict | None = None
     cost: dict = field(default_factory=dict)           # per stage: evaluations, sim_time, wall_time
     error: str | None = None
+    # the points below the fold known with the fold (the next slices' branch shape; not the branch traced down
+    # after it, so that those slices need not wait for it); not in chart.json
+    shape: list[dict] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -316,10 +320,18 @@ def _extrapolate(xs: list[float], ys: list[float], x: float) -> float:
     return ys[-1]
 
 
+def _shape(s: SliceResult, points: list[dict]) -> set[tuple[float, float]]:
+    """Points of a slice below its fold, normalised as Prediction.profile is."""
+    Vf, Af, Vh = s.fold["parameter"], s.fold["A1"], s.hopf["parameter"]
+    return {(b["A1"] / Af, (b["parameter"] - Vf) / (Vh - Vf)) for b in points
+            if b["A1"] < Af and math.isfinite(b["parameter"]) and Vh != Vf}
+
+
 def predict(done: list[SliceResult], value: float) -> Prediction | None:
-    """The next slice from the slices before it along its chain (nearest last), each quantity linearly
-    extrapolated from the nearest two: the Hopf point and its frequency, the fold's distance from the
-    Hopf point, its amplitude, mean and frequency; the branch shape of the nearest slice."""
+    """The next slice from the slices before it along its chain (the first slice first, nearest last), each
+    quantity linearly extrapolated from the nearest two: the Hopf point and its frequency, the fold's
+    distance from the Hopf point, its amplitude, mean and frequency; the branch shape of the nearest slice
+    near its fold (its ``shape`` and fold points), of the first slice further down."""
     good = [s for s in done if s.ok][-2:]
     if not good:
         return None
@@ -330,10 +342,9 @@ def predict(done: list[SliceResult], value: float) -> Prediction | None:
     width = ex([s.hopf["parameter"] - s.fold["parameter"] for s in good])
     fold = Fold(hopf - width, ex([s.fold["A1"] for s in good]), ex([s.fold["A0"] for s in good]),
                 w_h * ex([s.fold["omega"] / s.hopf["omega"] for s in good]), "predicted")
-    last = good[-1]
-    Vf, Af, Vh = last.fold["parameter"], last.fold["A1"], last.hopf["parameter"]
-    prof = {(b["A1"] / Af, (b["parameter"] - Vf) / (Vh - Vf)) for b in last.branch + last.fold_points
-            if b["A1"] < Af and math.isfinite(b["parameter"]) and Vh != Vf}
+    prof = _shape(good[-1], good[-1].shape + good[-1].fold_points)
+    low = min((x for x, _ in prof), default=1.0)  # below the nearest slice's points: the first slice's shape
+    prof |= {(x, y) for x, y in _shape(done[0], done[0].shape) if x < low} if done[0].ok else set()
     prof |= {(0.0, 1.0), (1.0, 0.0)}
     xs, ys = zip(*sorted(prof))
     return Prediction(hopf, w_h, fold, (xs, ys), len(good))
@@ -505,7 +516,28 @@ def _hopf_stage(run: ChartRun, service: EvaluationService, res: SliceResult, gue
         f"{hopf.evaluations} evaluations, {hopf.sim_time:.0f} s simulated)")
 
 
-def start_slice(run: ChartRun, value: float) -> SliceResult:
+@dataclass
+class OpenSlice:
+    """A slice whose Hopf point and fold are known (all that the next slices of its chain need), its service
+    and journal still open for the branch below the fold (the robustness map), which :func:`finish_slice`
+    traces beside the next slices: so a chain waits for folds, not for branches."""
+
+    result: SliceResult
+    say: Progress
+    service: EvaluationService | None = None
+    journal: Journal | None = None
+    below: list[PointRecord] = field(default_factory=list)  # the branch's points so far, by decreasing A1
+    extend: bool = False                                    # trace it down to A1_min
+    branch_file: tuple[Path, list[PointRecord]] | None = None  # (folder, points) of the slice's branch.json
+
+    def close(self) -> None:
+        if self.service is not None:
+            self.service.close()
+            self.journal.close()
+            self.service = self.journal = None
+
+
+def start_slice(run: ChartRun, value: float) -> OpenSlice:
     """The first slice: the whole trace of the rig file's settings there (as ``trace``), its fold from the
     branch, then its Hopf point searched around the branch's own approach to zero amplitude."""
     name = run.settings.parameter
@@ -513,6 +545,7 @@ def start_slice(run: ChartRun, value: float) -> SliceResult:
     say = lambda m: run.progress(f"[{name}={value:g}] {m}")  # noqa: E731
     scfg = slice_config(run.cfg, name, value)
     res = SliceResult(value, True)
+    out = OpenSlice(res, say)
     t0 = time.perf_counter()
     try:
         meta = run_trace(scfg, run.fmu, where / "trace", resume=run.mode == "resume",
@@ -520,7 +553,7 @@ def start_slice(run: ChartRun, value: float) -> SliceResult:
                          corrector=run.corrector(), progress=say)
     except TraceFailed as e:
         res.error = f"trace: {e}"
-        return res
+        return out
     res.cost["trace"] = {"evaluations": meta["evaluations"], "sim_time": meta["sim_time"],
                          "wall_time": time.perf_counter() - t0}
     _, points = read_branch(where / "trace" / "branch.json")
@@ -528,54 +561,52 @@ def start_slice(run: ChartRun, value: float) -> SliceResult:
     fold = fold_of(ordered)
     if fold is None:
         res.error = "trace: the branch did not turn among its converged CBC points"
-        return res
+        return out
     below = unstable_part(ordered, fold)
-    res.branch = [_point_row(p) for p in below]
+    res.branch = res.shape = [_point_row(p) for p in below]
     low = sorted(below, key=lambda p: p.A1)[:4]
     guess, _ = extrapolate_to_zero_amplitude([p.A1 for p in low], [p.parameter for p in low])
     if not math.isfinite(guess):
         guess = low[0].parameter if low else fold.parameter
-    service, journal = _service(run, scfg, where)
+    out.service, out.journal = _service(run, scfg, where)
     try:
-        t0, c0 = time.perf_counter(), service.cost.copy()
-        fold, extra = confirmed_fold(service, ordered, fold, run.corrector(), say)
+        t0, c0 = time.perf_counter(), out.service.cost.copy()
+        fold, extra = confirmed_fold(out.service, ordered, fold, run.corrector(), say)
         res.fold = asdict(fold)
         if extra is not None:
-            res.cost["fold"] = _stage(service.cost - c0, time.perf_counter() - t0)
+            res.cost["fold"] = _stage(out.service.cost - c0, time.perf_counter() - t0)
             res.fold_points = [_point_row(extra)]
         say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method})")
-        down = meta.get("stop_reasons", {}).get("down", "")
-        if run.settings.robustness and len(below) >= 2 and " left [" in down:
-            # the trace's descent ended at its [openloop] window: the map needs the branch down to A1_min
-            t1, c1 = time.perf_counter(), service.cost.copy()
-            new, why = trace_down(service, below, run.corrector(), say)
-            res.cost["branch"] = _stage(service.cost - c1, time.perf_counter() - t1)
-            say(f"branch down beyond the trace's window: {why}")
-            res.branch = [_point_row(p) for p in below + new]
-        _hopf_stage(run, service, res, guess, low[0].omega if low else fold.omega, say)
-    finally:
-        service.close()
-        journal.close()
-    return res
+        _hopf_stage(run, out.service, res, guess, low[0].omega if low else fold.omega, say)
+    except BaseException:
+        out.close()
+        raise
+    down = meta.get("stop_reasons", {}).get("down", "")
+    # the trace's descent ended at its [openloop] window: the map needs the branch down to A1_min
+    out.below = below
+    out.extend = res.ok and run.settings.robustness and len(below) >= 2 and " left [" in down
+    return out
 
 
-def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> SliceResult:
-    """A slice from the slices before it: Hopf point, tracked fold, and (robustness) the branch below it."""
+def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> OpenSlice:
+    """A slice from the slices before it: Hopf point and tracked fold (the branch below it: finish_slice)."""
     name = run.settings.parameter
     where = run.folder / _slice_name(name, value)
     say = lambda m: run.progress(f"[{name}={value:g}] {m}")  # noqa: E731
     res = SliceResult(value, False)
+    out = OpenSlice(res, say)
     pred = predict(before, value)
     if pred is None:
         res.error = "not attempted: no slice before it along its chain has a Hopf point and a fold"
-        return res
+        return out
     scfg = slice_config(run.cfg, name, value)
-    service, journal = _service(run, scfg, where)
+    service, journal = out.service, out.journal = _service(run, scfg, where)
     corrector = run.corrector()
     try:
         _hopf_stage(run, service, res, pred.hopf, pred.hopf_omega, say)
         if res.hopf is None:
-            return res
+            out.close()
+            return out
         pred = pred.moved_to(res.hopf["parameter"], res.hopf["omega"])  # from the Hopf point measured now
         say(f"predicted fold {run.cfg.parameter}={pred.fold.parameter:.5g} A1={pred.fold.A1:.5g}")
         t0, c0 = time.perf_counter(), service.cost.copy()
@@ -592,7 +623,8 @@ def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> Sli
         fold = fold_of(points) if not why else None
         if fold is None:
             res.error = f"fold: {why or 'the branch did not turn among its converged CBC points'}"
-            return res
+            out.close()
+            return out
         fold, extra = confirmed_fold(service, points, fold, corrector, say)
         res.cost["fold"] = _stage(service.cost - c0, time.perf_counter() - t0)
         if extra is not None:
@@ -600,20 +632,36 @@ def tracked_slice(run: ChartRun, value: float, before: list[SliceResult]) -> Sli
         res.fold = asdict(fold)
         say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method}; "
             f"{res.cost['fold']['evaluations']} evaluations)")
-        below = unstable_part(points, fold)
-        tracked = len(below)  # (of the fold tracking's own points: in `points` already)
-        if run.settings.robustness and len(below) >= 2:
-            t0, c0 = time.perf_counter(), service.cost.copy()
-            new, why = trace_down(service, below, corrector, say)
-            res.cost["branch"] = _stage(service.cost - c0, time.perf_counter() - t0)
-            say(f"branch down: {why}")
-            below = below + new
-        res.branch = [_point_row(p) for p in below]
-        write_branch(points + below[tracked:], where, "branch",
-                     {"slice": {name: value}, "hopf": res.hopf, "fold": res.fold})
+    except BaseException:
+        out.close()
+        raise
+    out.below = unstable_part(points, fold)  # (of the fold tracking's own points: in `points` already)
+    res.branch = [_point_row(p) for p in out.below]
+    out.extend = run.settings.robustness and len(out.below) >= 2
+    out.branch_file = (where, points)
+    return out
+
+
+def finish_slice(run: ChartRun, s: OpenSlice) -> SliceResult:
+    """The branch of an open slice traced down from its fold (where the chart asks for it), its branch.json
+    written, its journal closed, and the log line that ends the slice."""
+    res = s.result
+    try:
+        new: list[PointRecord] = []
+        if s.service is not None and s.extend:
+            t0, c0 = time.perf_counter(), s.service.cost.copy()
+            s.service.background = True  # (beside the chains: on the workers they leave idle)
+            new, why = trace_down(s.service, s.below, run.corrector(), s.say)
+            res.cost["branch"] = _stage(s.service.cost - c0, time.perf_counter() - t0)
+            s.say(f"branch down: {why}")
+            res.branch = [_point_row(p) for p in s.below + new]
+        if s.branch_file is not None:
+            where, points = s.branch_file
+            write_branch(points + new, where, "branch", {"slice": {run.settings.parameter: res.value},
+                                                         "hopf": res.hopf, "fold": res.fold})
     finally:
-        service.close()
-        journal.close()
+        s.close()
+    slice_finished(run, res)
     return res
 
 
@@ -625,36 +673,39 @@ def slice_finished(run: ChartRun, res: SliceResult) -> None:
     run.progress(f"slice {name}={res.value:g} finished: {what}")
 
 
-def run_chain(run: ChartRun, first: SliceResult, values: list[float]) -> list[SliceResult]:
-    """Slices one after the other away from the first one; each predicted from the ones before it."""
+def run_chain(run: ChartRun, first: SliceResult, values: list[float],
+              then: Callable[[OpenSlice], None]) -> None:
+    """Slices one after the other away from the first one, each predicted from the ones before it; each
+    slice handed to `then` (which finishes it, now or beside the next slices) once its fold is known."""
     done = [first]
-    out = []
     for v in values:
-        res = tracked_slice(run, v, done)
-        slice_finished(run, res)
-        out.append(res)
-        if res.ok:
-            done.append(res)
-    return out
+        s = tracked_slice(run, v, done)
+        if s.result.ok:
+            done.append(s.result)
+        then(s)
 
 
 # ---- the independent linear check ----------------------------------------------------------------------
 def linear_checks(cfg: RigConfig, values: list[float]) -> dict[float, dict | str]:
-    """The rig's `[chart] critical_command` at every slice ({value} replaced), run at once in their own
-    processes: value -> its JSON, or why it failed. Empty without a command."""
+    """The rig's `[chart] critical_command` at every slice ({value} replaced), one after the other at the
+    lowest CPU priority (the chart's evaluations go first; the checks use the moments they leave a core
+    idle): value -> its JSON, or why it failed. Empty without a command."""
     cmd = cfg.file.chart.critical_command
     if not cmd:
         return {}
     base = Path(cfg.source).parent
-    procs = {}
     out: dict[float, dict | str] = {}
     for v in values:
         args = [expand_placeholders(a.replace("{value}", repr(float(v))), base) for a in cmd]
         try:
-            procs[v] = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=base)
+            p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=base)
         except OSError as e:  # no such program, not executable
             out[v] = f"{args[0]}: {e.strerror or e}"
-    for v, p in procs.items():
+            continue
+        try:  # (not preexec_fn: it is unsafe beside the chart's threads)
+            os.setpriority(os.PRIO_PROCESS, p.pid, 19)
+        except (AttributeError, OSError):  # no such call here (Windows), or the child has already ended
+            pass
         so, se = p.communicate()
         try:
             out[v] = json.loads(so) if p.returncode == 0 else f"exit {p.returncode}: {se.strip()[-300:]}"
@@ -725,15 +776,22 @@ def chart(rig_path: str | Path, out: str | Path = "results", quick: bool = False
     progress(f"chart: {len(values)} slices of {ch.parameter} in [{values[0]:g}, {values[-1]:g}], first at "
              f"{ch.start_value:g}")
     first = start_slice(run, ch.start_value)
-    slice_finished(run, first)
     below = sorted((v for v in values if v < ch.start_value), reverse=True)
     above = sorted(v for v in values if v > ch.start_value)
     if workers > 1 or scheduler:
-        with ThreadPoolExecutor(2, thread_name_prefix="chart-chain") as pool:
-            chains = [pool.submit(run_chain, run, first, vs) for vs in (below, above)]
-            results = [first] + [r for f in chains for r in f.result()]
+        # the two chains at once; each slice's branch below its fold beside them, as background work that
+        # takes only workers the chains leave idle (the folds are what the next slices wait for)
+        with ThreadPoolExecutor(len(values), thread_name_prefix="chart-branch") as branches, \
+                ThreadPoolExecutor(2, thread_name_prefix="chart-chain") as pool:
+            finishing = [branches.submit(finish_slice, run, first)]
+            then = lambda s: finishing.append(branches.submit(finish_slice, run, s))  # noqa: E731
+            for f in [pool.submit(run_chain, run, first.result, vs, then) for vs in (below, above)]:
+                f.result()
+            results = [f.result() for f in finishing]
     else:
-        results = [first] + run_chain(run, first, below) + run_chain(run, first, above)
+        results = [finish_slice(run, first)]
+        for vs in (below, above):
+            run_chain(run, first.result, vs, lambda s: results.append(finish_slice(run, s)))
     results.sort(key=lambda s: s.value)
     lin_thread.join()
     for s in results:
@@ -756,6 +814,7 @@ def chart_document(cfg: RigConfig, results: list[SliceResult], quick: bool, wall
     ch = cfg.file.chart
     slices = [asdict(s) for s in results]
     for s in slices:
+        del s["shape"]
         lin, hopf = s["linear"], s["hopf"]
         if lin and "V_cr" in lin and hopf:
             s["hopf_minus_linear"] = hopf["parameter"] - lin["V_cr"]

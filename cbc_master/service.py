@@ -60,7 +60,31 @@ def _evaluate_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, re
 
 class _Pool(ProcessPoolExecutor):
     """A process pool that remembers every worker it started: when one dies, the pool forgets its workers,
-    and what the dead one died of (its exit signal) is what names the failure."""
+    and what the dead one died of (its exit signal) is what names the failure. It also counts the tasks
+    in flight (submitted, not finished) of every service sharing it: a background service submits only
+    while fewer than `workers` are (see EvaluationService.background)."""
+
+    def __init__(self, workers: int, **kwargs):
+        super().__init__(workers, **kwargs)
+        self.workers, self.in_flight, self.slots = workers, 0, threading.Condition()
+
+    def submit(self, fn, /, *args, background: bool = False, **kwargs):
+        with self.slots:
+            while background and self.in_flight >= self.workers and not getattr(self, "_broken", False):
+                self.slots.wait(0.5)
+            self.in_flight += 1
+        try:
+            fut = super().submit(fn, *args, **kwargs)
+        except BaseException:
+            self._ended(None)
+            raise
+        fut.add_done_callback(self._ended)
+        return fut
+
+    def _ended(self, _fut) -> None:
+        with self.slots:
+            self.in_flight -= 1
+            self.slots.notify_all()
 
     def _spawn_process(self):
         super()._spawn_process()
@@ -296,6 +320,10 @@ class EvaluationService:
         self._pool = None
         self._client = None
         self._ahead: dict = {}  # request key -> future of a prefetched evaluation (local pool only)
+        #: background work (a chart's branches beside its chains of folds): on a local pool, each request is
+        #: submitted only when a worker is free of every service's work, so that work others wait for goes
+        #: first; on Dask, at a lower priority. Where it runs never changes a result, only when.
+        self.background = False
         # the cost account and anchors seen: evaluate may be called from two threads (a study's orbit
         # runs beside its separatrix), each on the pool's workers
         self._books = threading.Lock()
@@ -347,7 +375,8 @@ class EvaluationService:
         todo = [] if serial else [i for i in todo if not requests[i].runs_on]
         if todo and self._pool is not None:
             futs = {(self._ahead.pop(requests[i].key(), None)
-                     or self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i])): i
+                     or self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i],
+                                          background=self.background)): i
                     for i in todo}
             while futs:
                 done, _ = wait(futs, return_when=FIRST_COMPLETED)
@@ -356,7 +385,7 @@ class EvaluationService:
                     self._finish(requests[i], f.result(), out, i)
         elif todo:
             futs = {self._client.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i],
-                                        pure=False): i for i in todo}
+                                        pure=False, priority=-1 if self.background else 0): i for i in todo}
             from dask.distributed import as_completed
 
             for f in as_completed(list(futs)):

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import c_oscillator_reference as ref
+import numpy as np
 import pytest
 
 from cbc_master.chart import Fold, chart, fold_of, predict, SliceResult
@@ -204,6 +205,25 @@ def test_prediction_extrapolates_the_nearest_two_slices():
     assert p.hopf == pytest.approx(0.0) and p.fold.parameter == pytest.approx(-1.1) and p.fold.A1 == pytest.approx(1.3)
     # the branch shape: the fold at 0, the Hopf point at 1
     assert p.parameter_at(p.fold.A1) == pytest.approx(p.fold.parameter)
+
+
+def test_prediction_takes_the_shape_near_the_fold_from_the_nearest_slice_and_below_from_the_first():
+    """A slice's successors need its fold, not its branch traced down after it: the shape below the fold
+    is the nearest slice's near the fold (its fold points) and the first slice's further down."""
+    def pt(V, A):
+        return {"parameter": V, "A1": A}
+    # first slice: Hopf 2.0, fold 1.0 at A1 1.0; its branch half way (y = 0.5) already at A1 = 0.8
+    first = SliceResult(1.0, True, hopf={"parameter": 2.0, "omega": 5.0},
+                        fold={"parameter": 1.0, "A1": 1.0, "A0": 0.0, "omega": 4.0}, shape=[pt(1.5, 0.8), pt(1.9, 0.2)])
+    # nearest slice: Hopf 3.0, fold 1.0 at A1 1.0; its fold points say y = 0.1 at A1 = 0.9; a branch traced
+    # down after its fold (y = 0.9 at A1 = 0.5) that the prediction must not use
+    near = SliceResult(1.5, False, hopf={"parameter": 3.0, "omega": 5.0},
+                       fold={"parameter": 1.0, "A1": 1.0, "A0": 0.0, "omega": 4.0},
+                       fold_points=[pt(1.2, 0.9)], branch=[pt(1.2, 0.9), pt(2.8, 0.5)])
+    p = predict([first, near], 1.5)  # (at the nearest slice's own value: its Hopf point and fold)
+    assert p.parameter_at(0.9) == pytest.approx(1.2)  # the nearest slice's fold point: y = 0.1
+    assert p.parameter_at(0.8) == pytest.approx(1.0 + 0.5 * 2.0)  # the first slice's shape: y = 0.5
+    assert p.parameter_at(0.5) == pytest.approx(1.0 + np.interp(0.5, [0.2, 0.8], [0.9, 0.5]) * 2.0)
 
 
 def test_a_partial_chart_is_written_and_fails(c_oscillator_fmus, tmp_path):

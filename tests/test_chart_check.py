@@ -66,7 +66,7 @@ def test_fold_rows_use_the_bracket_midpoint_on_the_start_and_end_slices(tmp_path
         jobs.append(job)
         name, value, V_fold, rel = job
         mid = {0.06: 1.0, 0.075: 1.1626 / 1.002, 0.09: 1.3}[value]
-        return {"alive": mid + 2e-4, "gone": mid - 2e-4, "runs": 9, "wall": 0.0}
+        return {"alive": mid + 2e-4, "gone": mid - 2e-4, "runs": 9, "wall": 0.0, "spread": 1e-3}
 
     monkeypatch.setattr(cc, "_bracket", fake)
     hopf = {"parameter": lin075.V_cr, "omega": lin075.omega}
@@ -84,6 +84,35 @@ def test_fold_rows_use_the_bracket_midpoint_on_the_start_and_end_slices(tmp_path
     jobs.clear()
     rows = [r for r in cc.check(doc, chosen=[0.09], fold_tol=1e-3) if r["check"] == "fold"]
     assert [r["value"] for r in rows] == [0.09] and len(jobs) == 1
+
+
+def test_a_bracket_whose_open_loop_motion_is_not_periodic_is_not_compared(tmp_path, lin075, monkeypatch, capsys):
+    """Where the belt carries a modulated motion down to the bracket (the cycle lost its stability above the
+    fold), the bracket is not the fold of cycles: the row says so, neither PASS nor FAIL, and the exit status
+    counts only real failures."""
+    spread = {0.075: 0.5e-2, 0.09: 6.5e-2}
+    monkeypatch.setattr(cc, "_bracket", lambda job: {"alive": job[2] + 2e-4, "gone": job[2] - 2e-4, "runs": 9,
+                                                     "wall": 0.0, "spread": spread[job[1]]})
+    hopf = {"parameter": lin075.V_cr, "omega": lin075.omega}
+    slices = [{"value": v, "hopf": hopf if v == 0.075 else {"parameter": _linear(v).V_cr, "omega": 1.0},
+               "fold": {"parameter": f, "A1": 0.6}, "start": v == 0.075} for v, f in ((0.075, 1.1626), (0.09, 1.54))]
+    path = _write(tmp_path, slices)
+    rows = {r["value"]: r for r in cc.check(cc.load_chart(path)) if r["check"] == "fold"}
+    assert rows[0.075]["ok"] is True and rows[0.09]["ok"] is None and "not a periodic orbit" in rows[0.09]["note"]
+    assert cc.main([str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "NOT COMPARABLE" in out and "3 of 4 checks passed; 1 not comparable" in out
+    spread[0.075] = float("nan")  # no periodic motion seen at all: not comparable either
+    assert [r["ok"] for r in cc.check(cc.load_chart(path)) if r["check"] == "fold"] == [None, None]
+
+
+def test_the_attractor_spread_tells_a_periodic_orbit_from_a_modulated_motion():
+    """On the plant itself (short runs): the stable cycle well above the fold at l = 0.06 is periodic (spread
+    well below the criterion); 9 % below that speed, above the open-loop bracket, the motion is modulated."""
+    p = TyreParameters(l=0.06)
+    top = cc._top_cycle(p, 1.05)
+    assert cc.attractor_spread(p, 1.05, top.state, T=15.0, peaks=20) < 0.1 * cc.PERIODIC
+    assert cc.attractor_spread(p, 0.95, top.state, T=30.0, peaks=40) > cc.PERIODIC
 
 
 @pytest.mark.parametrize("doc, needle", [

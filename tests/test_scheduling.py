@@ -194,3 +194,35 @@ def test_sweep_chains_visit_every_grid_point_once_down_chains_first():
     grid = [round(lo + k * step, 9) for k in range(round((hi - lo) / step) + 1)]
     assert sorted(visited) == grid  # each once: no chain runs into the next one's kick
     assert sweep_chains(start, step, lo, hi) == [SweepChain(start, -1, lo), SweepChain(start, +1, hi, False)]
+
+
+def _stamp(seconds: float) -> tuple[float, float]:
+    t0 = time.time()
+    time.sleep(seconds)
+    return t0, time.time()
+
+
+def test_background_work_waits_for_a_free_worker_and_work_others_wait_for_goes_first():
+    """A chart's branches run beside its chains of folds only on workers the chains leave idle: on a pool
+    of one worker busy with a task, a background task is not submitted until that task has ended, while a
+    task submitted normally is queued at once (and runs before the background one)."""
+    import threading
+
+    from cbc_master.service import _Pool
+
+    pool = _Pool(1)
+    try:
+        busy = pool.submit(_stamp, 1.0)
+        got: dict = {}
+        t = threading.Thread(target=lambda: got.update(bg=pool.submit(_stamp, 0.1, background=True)))
+        t.start()
+        time.sleep(0.3)  # the background submission waits: one task in flight on one worker
+        assert "bg" not in got and pool.in_flight == 1
+        front = pool.submit(_stamp, 0.1)  # normal work is queued at once
+        assert pool.in_flight == 2
+        t.join(timeout=30)
+        bg = got["bg"]
+        assert busy.result()[1] <= front.result()[0] + 1e-3 and front.result()[1] <= bg.result()[0] + 1e-3
+        assert pool.in_flight == 0
+    finally:
+        pool.shutdown(wait=True)
