@@ -131,16 +131,19 @@ def _top_cycle(params, V_top: float):
     return run_cycle(params, V_top, state, 0.0, 3.0)  # settled: record 3 s more for A_ref
 
 
-def attractor_spread(params, V: float, state, T: float = 30.0, peaks: int = 40) -> float:
-    """How far the open-loop attractor at V (run T s on from ``state``) is from a periodic orbit: the spread
-    of its last `peaks` maxima of psi relative to their mean (nan with fewer maxima).
+def attractor_spread(params, V: float, state, T: float = 30.0, peaks: int = 40) -> tuple[float, bool]:
+    """How far the open-loop motion at V (run T s on from ``state``) is from a periodic orbit: the spread
+    of its last `peaks` maxima of psi relative to their mean (nan with fewer maxima), and whether it lasted
+    (its last maximum above half its first: near the fold a motion that survived a trial may still be
+    passing the fold's ghost, slowly, on its way to rest).
 
-    Why: the open-loop bisection finds where the attractor the belt carries down in speed disappears. That is
-    the fold of cycles only if the attractor is the stable periodic orbit. Measured on the tyre: at l = 0.075,
-    V = 1.17 (0.6 % above its fold) 1.3 %, at l = 0.11, V = 2.46: 0.007 %, at l = 0.06, V = 1.05: 0.09 %, but
-    V = 0.95: 11 % and V = 0.897: 6.5 %: there the cycle has lost its stability above the fold and the belt
-    carries a modulated motion whose disappearance (a crisis) the bisection brackets, not the fold of cycles,
-    which a CBC trace finds lower (the unstable cycles it holds there have a non-invasive control)."""
+    Why: the open-loop bisection finds where the motion the belt carries down in speed disappears. That is
+    the fold of cycles only if that motion is the stable periodic orbit. Measured on the tyre (peaks of 30 s):
+    l = 0.075 at V = 1.17 (0.6 % above its fold) 1.3 %; l = 0.11 at V = 2.46: 0.007 %; l = 0.06 at
+    V = 1.05: 0.09 %, but at V = 0.95 11 % for 150 s on end (a modulated motion: what the 5 % steps from
+    above reach there is not periodic), and 0.28 % again at the top of its bracket (0.8929,
+    reached by the 0.5 % staircase from 0.921).
+    """
     import numpy as np
 
     from tyre_caster import TyreCasterPlant
@@ -153,10 +156,12 @@ def attractor_spread(params, V: float, state, T: float = 30.0, peaks: int = 40) 
     for i in range(psi.size):
         pl.step(h)
         psi[i] = pl.psi
-    top = [psi[i] for i in range(1, psi.size - 1) if psi[i - 1] < psi[i] >= psi[i + 1]][-peaks:]
-    if len(top) < peaks:
-        return math.nan
-    return float((max(top) - min(top)) / np.mean(top))
+    tops = [psi[i] for i in range(1, psi.size - 1) if psi[i - 1] < psi[i] >= psi[i + 1]]
+    lasted = len(tops) >= 2 and tops[-1] > 0.5 * tops[0]
+    if len(tops) < peaks or not lasted:
+        return math.nan, lasted
+    top = tops[-peaks:]
+    return float((max(top) - min(top)) / np.mean(top)), lasted
 
 
 def _bracket(job: tuple[str, float, float, float]) -> dict:
@@ -204,10 +209,10 @@ def _bracket(job: tuple[str, float, float, float]) -> dict:
                 hi, state = mid, c.state
             else:
                 lo = mid
-        spread = attractor_spread(params, hi, state)
+        spread, lasted = attractor_spread(params, hi, state)
     except (ParameterError, PlantError) as e:
         return {"error": str(e)}
-    return {"alive": hi, "gone": lo, "runs": runs, "spread": spread, "wall": time.perf_counter() - t0}
+    return {"alive": hi, "gone": lo, "runs": runs, "spread": spread, "lasted": lasted, "wall": time.perf_counter() - t0}
 
 
 def check(doc: dict, *, fold: bool = True, chosen: list[float] | None = None, hopf_tol: float = HOPF_TOL,
@@ -263,12 +268,16 @@ def check(doc: dict, *, fold: bool = True, chosen: list[float] | None = None, ho
         row["reference"] = 0.5 * (b["alive"] + b["gone"])
         row["rel"] = row["chart"] / row["reference"] - 1
         row["ok"] = abs(row["rel"]) <= fold_tol
-        note = (f"bracket [{b['gone']:.5f}, {b['alive']:.5f}], {b['runs']} runs, {b['wall']:.0f} s; peak spread of "
-                f"the open-loop attractor at its top {100 * b['spread']:.2g} %")
-        if not b["spread"] <= PERIODIC:  # (nan included: no periodic motion seen at all)
+        note = f"bracket [{b['gone']:.5f}, {b['alive']:.5f}], {b['runs']} runs, {b['wall']:.0f} s; "
+        if not b.get("lasted", True):
+            note += ("the motion at its top decays in 30 s more (a 40 s trial is too short there: the open-loop "
+                     "fold lies higher)")
+        elif not b["spread"] <= PERIODIC:
             row["ok"] = None
-            note += (f" (> {100 * PERIODIC:g} %: not a periodic orbit; the bracket is where that motion disappears, "
-                     "not the fold of cycles: not comparable)")
+            note += (f"peak spread of the motion at its top {100 * b['spread']:.2g} % (> {100 * PERIODIC:g} %: not a "
+                     "periodic orbit; the bracket is where that motion disappears, not the fold of cycles: not comparable)")
+        else:
+            note += f"peak spread of the motion at its top {100 * b['spread']:.2g} %"
         row["note"] = f"{row['note']}; {note}" if row["note"] else note
     return rows + frows
 
