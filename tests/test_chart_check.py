@@ -104,6 +104,10 @@ def test_a_bracket_whose_open_loop_motion_is_not_periodic_is_not_compared(tmp_pa
     assert "NOT COMPARABLE" in out and "3 of 4 checks passed; 1 not comparable" in out
     spread[0.075] = float("nan")  # no periodic motion seen at all: not comparable either
     assert [r["ok"] for r in cc.check(cc.load_chart(path)) if r["check"] == "fold"] == [None, None]
+    monkeypatch.setattr(cc, "_bracket", lambda job: {"alive": job[2] + 2e-4, "gone": job[2] - 2e-4, "runs": 9,
+                                                     "wall": 0.0, "spread": float("nan"), "lasted": False})
+    rows = [r for r in cc.check(cc.load_chart(path)) if r["check"] == "fold"]  # decayed: compared, and said
+    assert [r["ok"] for r in rows] == [True, True] and all("trial is too short" in r["note"] for r in rows)
 
 
 def test_the_attractor_spread_tells_a_periodic_orbit_from_a_modulated_motion():
@@ -111,8 +115,10 @@ def test_the_attractor_spread_tells_a_periodic_orbit_from_a_modulated_motion():
     well below the criterion); 9 % below that speed, above the open-loop bracket, the motion is modulated."""
     p = TyreParameters(l=0.06)
     top = cc._top_cycle(p, 1.05)
-    assert cc.attractor_spread(p, 1.05, top.state, T=15.0, peaks=20) < 0.1 * cc.PERIODIC
-    assert cc.attractor_spread(p, 0.95, top.state, T=30.0, peaks=40) > cc.PERIODIC
+    periodic, lasted = cc.attractor_spread(p, 1.05, top.state, T=15.0, peaks=20)
+    assert lasted and periodic < 0.1 * cc.PERIODIC
+    modulated, lasted = cc.attractor_spread(p, 0.95, top.state, T=30.0, peaks=40)
+    assert lasted and modulated > cc.PERIODIC
 
 
 @pytest.mark.parametrize("doc, needle", [
