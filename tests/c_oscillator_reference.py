@@ -3,7 +3,7 @@
     x'' + omega0^2 x + c3 x^3 = (eps + b s^2 - g s^4) x' + F,     s = x'/omega0,   F = 0 here
 
 Periodic orbits: Poincare section x = 0 with x' > 0; the return map P(v0) is computed with
-solve_ivp (rtol 1e-11), cycles are the roots of P(v0) - v0 (brentq), the stable one is the
+solve_ivp (DOP853, rtol 1e-11), cycles are the roots of P(v0) - v0 (brentq), the stable one is the
 outermost. The fold of cycles is where max_v0 (P(v0) - v0) reaches zero. Amplitudes are the
 first-harmonic amplitude of the displacement over one period, A1 = |2/T int_0^T x e^{-i w t} dt|,
 with w = 2 pi / T: the quantity the CBC master measures. The Hopf point is where the eigenvalues
@@ -31,6 +31,7 @@ OMEGA0, C3, B, G = 5.0, -2.0, 1.5, 0.75
 EPS_RANGE = (-3.0, 1.0)
 B_RANGE = (0.8, 2.5)   # the b range over which the fold's brackets are checked
 RTOL, ATOL = 1e-11, 1e-12
+METHOD = "DOP853"  # 8th order: at rtol 1e-11 several times fewer steps than RK45, the same orbits to 1e-11
 V_MAX = 11.0      # section velocities searched: the softening well's separatrix is at v0 = omega0^2/sqrt(2|c3|) = 12.5
 X_BARRIER = OMEGA0 / math.sqrt(abs(C3))      # the top of the softening well's potential barrier (3.54)
 _T_SPLIT = 0.1    # the section is also crossed at t = 0: integrate past it before looking for the return
@@ -61,11 +62,11 @@ _escape.terminal = True
 
 def _orbit(v0: float, eps: float, b: float = B):
     args = (eps, 0.0, b)
-    first = solve_ivp(rhs, (0, _T_SPLIT), [0.0, v0], args=args, rtol=RTOL, atol=ATOL, events=_escape,
+    first = solve_ivp(rhs, (0, _T_SPLIT), [0.0, v0], args=args, method=METHOD, rtol=RTOL, atol=ATOL, events=_escape,
                       dense_output=True)
     if first.t_events[0].size:
         return None
-    rest = solve_ivp(rhs, (_T_SPLIT, 20.0), first.y[:, -1], args=args, rtol=RTOL, atol=ATOL,
+    rest = solve_ivp(rhs, (_T_SPLIT, 20.0), first.y[:, -1], args=args, method=METHOD, rtol=RTOL, atol=ATOL,
                      events=(_crossing, _escape), dense_output=True)
     if not rest.t_events[0].size:
         return None
