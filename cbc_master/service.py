@@ -58,6 +58,13 @@ def _evaluate_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None, re
     return _evaluator(cfg, fmu_path, unzip_dir).evaluate(req).to_dict()
 
 
+def _evaluate_together_in_worker(cfg: RigConfig, fmu_path: str, unzip_dir: str | None,
+                                 reqs: list[EvalRequest]) -> list[dict]:
+    """Requests of one warm-start anchor, one after the other on one worker: its anchor run made once."""
+    ev = _evaluator(cfg, fmu_path, unzip_dir)
+    return [ev.evaluate(r).to_dict() for r in reqs]
+
+
 class _Pool(ProcessPoolExecutor):
     """A process pool that remembers every worker it started: when one dies, the pool forgets its workers,
     and what the dead one died of (its exit signal) is what names the failure. It also counts the tasks
@@ -85,6 +92,11 @@ class _Pool(ProcessPoolExecutor):
         with self.slots:
             self.in_flight -= 1
             self.slots.notify_all()
+
+    def free(self) -> int:
+        """Workers not taken by any service's tasks in flight, now."""
+        with self.slots:
+            return max(0, self.workers - self.in_flight)
 
     def _spawn_process(self):
         super()._spawn_process()
@@ -374,15 +386,24 @@ class EvaluationService:
             self._finish(requests[i], self._local.evaluate(requests[i]).to_dict(), out, i)
         todo = [] if serial else [i for i in todo if not requests[i].runs_on]
         if todo and self._pool is not None:
-            futs = {(self._ahead.pop(requests[i].key(), None)
-                     or self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i],
-                                          background=self.background)): i
-                    for i in todo}
+            futs = {}
+            for group in self._tasks(requests, todo):
+                if len(group) == 1:
+                    i = group[0]
+                    f = (self._ahead.pop(requests[i].key(), None)
+                         or self._pool.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i],
+                                              background=self.background))
+                else:
+                    f = self._pool.submit(_evaluate_together_in_worker, self.cfg, self.fmu_path, self.unzip_dir,
+                                          [requests[i] for i in group], background=self.background)
+                futs[f] = group
             while futs:
                 done, _ = wait(futs, return_when=FIRST_COMPLETED)
                 for f in done:
-                    i = futs.pop(f)
-                    self._finish(requests[i], f.result(), out, i)
+                    group = futs.pop(f)
+                    res = f.result()
+                    for i, r in zip(group, res if len(group) > 1 else [res]):
+                        self._finish(requests[i], r, out, i)
         elif todo:
             futs = {self._client.submit(_evaluate_in_worker, self.cfg, self.fmu_path, self.unzip_dir, requests[i],
                                         pure=False, priority=-1 if self.background else 0): i for i in todo}
@@ -394,6 +415,28 @@ class EvaluationService:
         with self._books:
             self.cost.wall_time += time.perf_counter() - w0
         return out  # type: ignore[return-value]
+
+    def _tasks(self, requests: list[EvalRequest], todo: list[int]) -> list[list[int]]:
+        """The pool tasks for these requests: one each while free workers can take them all at once; else
+        the requests that share a warm-start anchor (a step's held orbits) together, one task, so that one
+        worker makes the anchor run once instead of each worker making it (the batch would wait for
+        workers anyway). Prefetched requests stay their own tasks. Which way never changes a result."""
+        if len(todo) <= 1 or self._pool.free() >= len(todo):
+            return [[i] for i in todo]
+        tasks: list[list[int]] = []
+        by_anchor: dict = {}
+        for i in todo:
+            r = requests[i]
+            if r.anchor is None or r.key() in self._ahead:
+                tasks.append([i])
+                continue
+            a = r.anchor if self.rig.tunable else replace(r.anchor, parameter=r.parameter)
+            if a in by_anchor:
+                by_anchor[a].append(i)
+            else:
+                by_anchor[a] = [i]
+                tasks.append(by_anchor[a])
+        return tasks
 
     def prefetch(self, requests: list[EvalRequest]) -> None:
         """Start these requests on the local pool now; a later :meth:`evaluate` of the same requests
