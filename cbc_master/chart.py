@@ -686,32 +686,43 @@ def run_chain(run: ChartRun, first: SliceResult, values: list[float],
 
 
 # ---- the independent linear check ----------------------------------------------------------------------
+def _run_low_priority(args: list[str], cwd: Path) -> object:
+    """A command at the lowest CPU priority: its JSON output, or why there is none (a string)."""
+    try:
+        p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd)
+    except OSError as e:  # no such program, not executable
+        return f"{args[0]}: {e.strerror or e}"
+    try:  # (not preexec_fn: it is unsafe beside the chart's threads)
+        os.setpriority(os.PRIO_PROCESS, p.pid, 19)
+    except (AttributeError, OSError):  # no such call here (Windows), or the child has already ended
+        pass
+    so, se = p.communicate()
+    if p.returncode != 0:
+        return f"exit {p.returncode}: {se.strip()[-300:]}"
+    try:
+        return json.loads(so)
+    except json.JSONDecodeError as e:
+        return f"not JSON ({e})"
+
+
 def linear_checks(cfg: RigConfig, values: list[float]) -> dict[float, dict | str]:
-    """The rig's `[chart] critical_command` at every slice ({value} replaced), one after the other at the
-    lowest CPU priority (the chart's evaluations go first; the checks use the moments they leave a core
-    idle): value -> its JSON, or why it failed. Empty without a command."""
+    """The rig's `[chart] critical_command`: with `{values}` once for all slices (the values joined by commas;
+    it prints a JSON list, one object per value, in order), else once per slice with `{value}` replaced;
+    one run after the other at the lowest CPU priority (the chart's evaluations go first; the checks use
+    the moments they leave a core idle): value -> its JSON, or why it failed. Empty without a command."""
     cmd = cfg.file.chart.critical_command
     if not cmd:
         return {}
     base = Path(cfg.source).parent
-    out: dict[float, dict | str] = {}
-    for v in values:
-        args = [expand_placeholders(a.replace("{value}", repr(float(v))), base) for a in cmd]
-        try:
-            p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=base)
-        except OSError as e:  # no such program, not executable
-            out[v] = f"{args[0]}: {e.strerror or e}"
-            continue
-        try:  # (not preexec_fn: it is unsafe beside the chart's threads)
-            os.setpriority(os.PRIO_PROCESS, p.pid, 19)
-        except (AttributeError, OSError):  # no such call here (Windows), or the child has already ended
-            pass
-        so, se = p.communicate()
-        try:
-            out[v] = json.loads(so) if p.returncode == 0 else f"exit {p.returncode}: {se.strip()[-300:]}"
-        except json.JSONDecodeError as e:
-            out[v] = f"not JSON ({e})"
-    return out
+    if any("{values}" in a for a in cmd):
+        joined = ",".join(repr(float(v)) for v in values)
+        got = _run_low_priority([expand_placeholders(a.replace("{values}", joined), base) for a in cmd], base)
+        if isinstance(got, list) and len(got) == len(values) and all(isinstance(d, dict) for d in got):
+            return dict(zip(values, got))
+        why = got if isinstance(got, str) else f"expected a JSON list of {len(values)} objects (one per value)"
+        return {v: why for v in values}
+    return {v: _run_low_priority([expand_placeholders(a.replace("{value}", repr(float(v))), base) for a in cmd], base)
+            for v in values}
 
 
 # ---- the chart ---------------------------------------------------------------------------------------

@@ -490,14 +490,16 @@ class Chart(Section):
     robustness: bool = _unit("", "trace every slice's unstable branch from its fold down to [continuation] A1_min "
                                  "(the robustness map); false: Hopf and fold curves only", default=True)
     critical_command: list[str] = _unit("", "optional independent check: a command printing JSON `{\"V_cr\": ..}` for "
-                                            "one slice, `{value}` replaced by the slice's value (placeholders "
-                                            "expanded)", default_factory=list)
+                                            "one slice, `{value}` replaced by the slice's value; or, with `{values}` "
+                                            "(the values joined by commas), a JSON list of those, one per value in "
+                                            "order, for all slices in one run (placeholders expanded)",
+                                        default_factory=list)
 
     @field_validator("critical_command")
     @classmethod
     def _known_placeholders(cls, v: list[str]) -> list[str]:
         for a in v:
-            _check_placeholders(a.replace("{value}", ""))
+            _check_placeholders(a.replace("{values}", "").replace("{value}", ""))
         return v
 
     @model_validator(mode="after")

@@ -2,6 +2,7 @@
 coefficient b, whose fold of cycles is known by shooting for every b (tests/c_oscillator_reference.py) and whose
 Hopf point is eps = 0 for every b (the linearisation). The master finds both from measurements only: the Hopf
 point from small released oscillations, the fold tracked from slice to slice."""
+import io
 import json
 import math
 import os
@@ -276,3 +277,40 @@ def test_a_linear_value_of_zero_is_compared_by_difference(c_oscillator_fmus, tmp
     doc = chart_document(cfg, [s], False, 1.0)
     assert doc["slices"][0]["hopf_minus_linear"] == -1e-6 and "hopf_vs_linear" not in doc["slices"][0]
     assert "| -1e-06 |" in chart_markdown(doc, 1.0, "m")
+
+
+@pytest.mark.parametrize("command, expect", [
+    # {values}: one run for all slices, a JSON list in order
+    ('import json, sys; print(json.dumps([{"V_cr": 2 * float(x)} for x in sys.argv[1].split(",")]))',
+     {1.25: {"V_cr": 2.5}, 1.5: {"V_cr": 3.0}}),
+    # a list of the wrong length: every slice says why
+    ('print("[{}]")', {1.25: "expected a JSON list of 2 objects (one per value)",
+                       1.5: "expected a JSON list of 2 objects (one per value)"})])
+def test_the_linear_check_of_every_slice_in_one_run(tmp_path, command, expect):
+    from cbc_master.chart import linear_checks
+    from cbc_master.rig import RigConfig
+
+    text = (C_EXAMPLE / "c_oscillator.rig.toml").read_text()
+    rig = tmp_path / "r.toml"
+    rig.write_text(text.replace("[chart]", "[chart]\ncritical_command = " + json.dumps(["{python}", "-c", command,
+                                                                                        "{values}"]), 1))
+    assert linear_checks(RigConfig.from_toml(rig), [1.25, 1.5]) == expect
+
+
+def test_the_tyres_linear_check_over_several_values_is_each_values_own():
+    """`tyre-caster critical-speed --set l=a,b --json` (the tyre chart's one run for all slices) lists what
+    `--set l=a` and `--set l=b` print, in order; two parameters with several values are refused."""
+    import contextlib
+
+    from tyre_caster import cli
+
+    def run(*args) -> object:
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            assert cli.main(["critical-speed", "--json", *args]) == 0
+        return json.loads(buf.getvalue())
+
+    both = run("--set", "l=0.06,0.09")
+    assert [d["set"] for d in both] == [{"l": 0.06}, {"l": 0.09}]
+    assert [d["V_cr"] for d in both] == [run("--set", "l=0.06")["V_cr"], run("--set", "l=0.09")["V_cr"]]
+    assert cli.main(["critical-speed", "--set", "l=0.06,0.07", "--set", "b_t=1,2"]) == 2

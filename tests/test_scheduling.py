@@ -226,3 +226,31 @@ def test_background_work_waits_for_a_free_worker_and_work_others_wait_for_goes_f
         assert pool.in_flight == 0
     finally:
         pool.shutdown(wait=True)
+
+
+def test_held_orbits_of_one_anchor_go_together_only_while_workers_are_short(hopf_fmu, tmp_path, monkeypatch):
+    """A step's held orbits share their warm-start anchor: while the pool has workers free for the whole
+    batch each is its own task (all at once); while it has not, they go as one task, whose worker makes
+    the anchor run once. Either way the results, costs and journal are the serial ones."""
+    from cbc_master.evaluation import Anchor
+
+    cfg = RigConfig.from_toml(small_rig(tmp_path, hopf_fmu))
+    anchor = Anchor(-0.5, 1.0, 0.0, 6.3, cfg.continuation.anchor_time)
+    other = Anchor(-0.52, 1.0, 0.0, 6.3, cfg.continuation.anchor_time)
+    reqs = [EvalRequest(-0.5, 1.0, 0.0, 6.3, anchor=anchor), EvalRequest(-0.5, 1.05, 0.0, 6.3, anchor=anchor),
+            EvalRequest(-0.52, 1.0, 0.0, 6.3, anchor=other), EvalRequest(-0.5, 0.0, 0.0, 1.0, control=False, kick=True)]
+    serial = EvaluationService(cfg, hopf_fmu, Journal(tmp_path / "s" / "journal.jsonl"))
+    expected = serial.evaluate(reqs)
+    serial.close()
+    for free, tasks in ((4, [[0], [1], [2], [3]]), (1, [[0, 1], [2], [3]])):
+        journal = Journal(tmp_path / f"p{free}" / "journal.jsonl")
+        service = EvaluationService(cfg, hopf_fmu, journal, workers=2)
+        try:
+            monkeypatch.setattr(service._pool, "free", lambda: free)
+            assert service._tasks(reqs, [0, 1, 2, 3]) == tasks
+            got = service.evaluate(reqs)
+        finally:
+            service.close()
+            journal.close()
+        assert [numbers(r) for r in got] == [numbers(r) for r in expected]
+        assert service.cost.evaluations == 4 and service.cost.sim_time == serial.cost.sim_time

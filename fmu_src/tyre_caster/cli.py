@@ -33,9 +33,10 @@ def _bounded(name: str, value: float, lo: float, hi: float, lo_open: bool = True
 SETTABLE: tuple[str, ...] = tuple(f.name for f in fields(TyreParameters) if f.type == "float" and f.name != "V")
 
 
-def _overrides(items: list[str]) -> dict[str, float]:
-    """``--set NAME=VALUE`` options as {name: value}: known names, numbers, each name once (ranges: TyreParameters)."""
-    out: dict[str, float] = {}
+def _overrides(items: list[str]) -> dict[str, list[float]]:
+    """``--set NAME=VALUE[,VALUE...]`` options as {name: values}: known names, numbers, each name once, at most
+    one name with several values (ranges: TyreParameters)."""
+    out: dict[str, list[float]] = {}
     for item in items:
         name, sep, text = item.partition("=")
         name = name.strip()
@@ -48,16 +49,43 @@ def _overrides(items: list[str]) -> dict[str, float]:
         if name in out:
             raise ParameterError(f"option --set {name}: given twice")
         try:
-            out[name] = float(text)
+            out[name] = [float(t) for t in text.split(",")]
         except ValueError:
-            raise ParameterError(f"option --set {name}={text!r}: the value must be a number") from None
+            raise ParameterError(f"option --set {name}={text!r}: the value must be a number "
+                                 "(or numbers separated by commas)") from None
+    several = [n for n, v in out.items() if len(v) > 1]
+    if len(several) > 1:
+        raise ParameterError(f"option --set: only one parameter may take several values (here {', '.join(several)})")
     return out
+
+
+def _boundary_doc(p: TyreParameters, overrides: dict[str, float], crossings: list, first) -> dict:
+    if first is None:
+        return {"set": overrides, "error": "no loss of stability in the scanned speeds"}
+    return {"V_cr": first.V_cr, "omega": first.omega, "damping_option": p.damping,
+            "frequency_Hz": first.omega / (2 * np.pi), "set": overrides, "boundaries": [c.as_dict() for c in crossings]}
 
 
 def _critical(args: argparse.Namespace) -> int:
     _bounded("--V-min", args.V_min, 0.0, MAX_SPEED)
     _bounded("--V-max", args.V_max, args.V_min, MAX_SPEED)
-    overrides = _overrides(args.set)
+    sets = _overrides(args.set)
+    varied = next((n for n, v in sets.items() if len(v) > 1), None)
+    if varied is not None:  # one analysis per value, in one process (a chart's check of all its slices at once)
+        cases = [{**{n: v[0] for n, v in sets.items()}, varied: x} for x in sets[varied]]
+        params = [_params(args, **o) for o in cases]  # every value's range checked before any work
+        docs = []
+        for p, o in zip(params, cases):
+            crossings = critical_speeds(p, V_min=args.V_min, V_max=args.V_max)
+            docs.append(_boundary_doc(p, o, crossings, next((c for c in crossings if c.loses_stability), None)))
+        if args.json:
+            print(json.dumps(docs, indent=2, default=float))
+        else:
+            for d in docs:
+                print(f"{varied}={d['set'][varied]!r}: " + (f"V = {d['V_cr']:.6f} m/s  omega = {d['omega']:.6f} rad/s"
+                                                            if "V_cr" in d else d["error"]))
+        return 0
+    overrides = {n: v[0] for n, v in sets.items()}
     p = _params(args, **overrides)  # TyreParameters checks each value's range, naming the parameter
     crossings = critical_speeds(p, V_min=args.V_min, V_max=args.V_max)
     first = next((c for c in crossings if c.loses_stability), None)
@@ -65,10 +93,7 @@ def _critical(args: argparse.Namespace) -> int:
         print(f"no loss of stability in [{args.V_min}, {args.V_max}] m/s", file=sys.stderr)
         return 1
     if args.json:
-        doc = {"V_cr": first.V_cr, "omega": first.omega, "damping_option": p.damping,
-               "frequency_Hz": first.omega / (2 * np.pi), "set": overrides,
-               "boundaries": [c.as_dict() for c in crossings]}
-        print(json.dumps(doc, indent=2, default=float))
+        print(json.dumps(_boundary_doc(p, overrides, crossings, first), indent=2, default=float))
     else:
         print(f"damping option: {p.damping}")
         if overrides:
@@ -127,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--V-min", type=float, default=0.2)
     c.add_argument("--V-max", type=float, default=12.0)
     c.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a plant parameter (repeatable), e.g. --set l=0.06; NAME one of "
+                   help="override a plant parameter (repeatable), e.g. --set l=0.06; one NAME may take several "
+                        "values, --set l=0.06,0.07: one analysis each (with --json a list, in order); NAME one of "
                         + ", ".join(SETTABLE))
     s = sub.add_parser("simulate", help="open-loop run from an initial yaw angle/rate (zero history)")
     s.add_argument("--V", type=float, required=True, help="towing speed [m/s]")
