@@ -569,18 +569,32 @@ def start_slice(run: ChartRun, value: float) -> OpenSlice:
     if not math.isfinite(guess):
         guess = low[0].parameter if low else fold.parameter
     out.service, out.journal = _service(run, scfg, where)
+    # the Hopf search on a service (an account) of its own on the same journal: with workers it runs beside the
+    # fold's confirmation (the chains wait for both), and its costs are its own however it ran
+    hopf_service = EvaluationService(scfg, run.fmu, out.journal, workers=run.workers, scheduler=run.scheduler)
+    hopf = SliceResult(value, True)
+    omega = low[0].omega if low else fold.omega
     try:
-        t0, c0 = time.perf_counter(), out.service.cost.copy()
-        fold, extra = confirmed_fold(out.service, ordered, fold, run.corrector(), say)
-        res.fold = asdict(fold)
-        if extra is not None:
-            res.cost["fold"] = _stage(out.service.cost - c0, time.perf_counter() - t0)
-            res.fold_points = [_point_row(extra)]
-        say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method})")
-        _hopf_stage(run, out.service, res, guess, low[0].omega if low else fold.omega, say)
+        with ThreadPoolExecutor(1, thread_name_prefix="chart-hopf") as beside:
+            searching = (beside.submit(_hopf_stage, run, hopf_service, hopf, guess, omega, say)
+                         if run.workers > 1 or run.scheduler else None)
+            t0, c0 = time.perf_counter(), out.service.cost.copy()
+            fold, extra = confirmed_fold(out.service, ordered, fold, run.corrector(), say)
+            res.fold = asdict(fold)
+            if extra is not None:
+                res.cost["fold"] = _stage(out.service.cost - c0, time.perf_counter() - t0)
+                res.fold_points = [_point_row(extra)]
+            say(f"fold {run.cfg.parameter}={fold.parameter:.6g} A1={fold.A1:.5g} ({fold.method})")
+            if searching is None:
+                _hopf_stage(run, hopf_service, hopf, guess, omega, say)
+            else:
+                searching.result()
+        res.cost["hopf"], res.hopf, res.error = hopf.cost["hopf"], hopf.hopf, hopf.error
     except BaseException:
         out.close()
         raise
+    finally:
+        hopf_service.close()
     down = meta.get("stop_reasons", {}).get("down", "")
     # the trace's descent ended at its [openloop] window: the map needs the branch down to A1_min
     out.below = below
