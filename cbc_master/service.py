@@ -430,7 +430,7 @@ class EvaluationService:
             if r.anchor is None or r.key() in self._ahead:
                 tasks.append([i])
                 continue
-            a = r.anchor if self.rig.tunable else replace(r.anchor, parameter=r.parameter)
+            a = self._anchor_run(r)
             if a in by_anchor:
                 by_anchor[a].append(i)
             else:
@@ -492,13 +492,18 @@ class EvaluationService:
         cost.wall_time += time.perf_counter() - w0
         return [r for r, _ in done]
 
+    def _anchor_run(self, req: EvalRequest):
+        """The anchor run a request starts from: its anchor, at the request's own value where the parameter is
+        fixed (a new instance at each value: evaluation.Evaluator runs the anchor there)."""
+        return req.anchor if self.rig.tunable else replace(req.anchor, parameter=req.parameter)
+
     def _count(self, req: EvalRequest, r: EvalResult) -> EvalResult:
         """Count an evaluation (computed or replayed). Its warm-start anchor run is counted once, the
         first time a request names it, whichever process computed it: so serial, parallel and resumed
         runs report the same totals."""
         self.cost.count(r)
         if req.anchor is not None:
-            a = req.anchor if self.rig.tunable else replace(req.anchor, parameter=req.parameter)
+            a = self._anchor_run(req)
             if a not in self._anchors_seen:
                 self._anchors_seen.add(a)
                 self.cost.add_sim(steps_for(a.duration, self.cfg.dt) * self.cfg.dt)

@@ -59,7 +59,9 @@ def _overrides(items: list[str]) -> dict[str, list[float]]:
     return out
 
 
-def _boundary_doc(p: TyreParameters, overrides: dict[str, float], crossings: list, first) -> dict:
+def _boundary_doc(p: TyreParameters, overrides: dict[str, float], crossings: list) -> dict:
+    """The JSON of one analysis: the first loss of stability and every boundary found."""
+    first = next((c for c in crossings if c.loses_stability), None)
     if first is None:
         return {"set": overrides, "error": "no loss of stability in the scanned speeds"}
     return {"V_cr": first.V_cr, "omega": first.omega, "damping_option": p.damping,
@@ -77,7 +79,7 @@ def _critical(args: argparse.Namespace) -> int:
         docs = []
         for p, o in zip(params, cases):
             crossings = critical_speeds(p, V_min=args.V_min, V_max=args.V_max)
-            docs.append(_boundary_doc(p, o, crossings, next((c for c in crossings if c.loses_stability), None)))
+            docs.append(_boundary_doc(p, o, crossings))
         if args.json:
             print(json.dumps(docs, indent=2, default=float))
         else:
@@ -93,7 +95,7 @@ def _critical(args: argparse.Namespace) -> int:
         print(f"no loss of stability in [{args.V_min}, {args.V_max}] m/s", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps(_boundary_doc(p, overrides, crossings, first), indent=2, default=float))
+        print(json.dumps(_boundary_doc(p, overrides, crossings), indent=2, default=float))
     else:
         print(f"damping option: {p.damping}")
         if overrides:
