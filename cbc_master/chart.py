@@ -45,7 +45,7 @@ from .rig import RigConfig, RigError
 from .rig_file import UsageProblems, expand_placeholders, parse_rig
 from .run import TraceFailed, fmu_fingerprint, run_trace, stderr_progress
 from .service import Cost, EvaluationService, start_workers
-from .study_common import branch_order, ensure_fmu, extrapolate_to_zero_amplitude, update_report
+from .study_common import branch_order, ensure_fmu, fit_hopf_end, update_report
 
 Progress = Callable[[str], None]
 
@@ -564,10 +564,9 @@ def start_slice(run: ChartRun, value: float) -> OpenSlice:
         return out
     below = unstable_part(ordered, fold)
     res.branch = res.shape = [_point_row(p) for p in below]
-    low = sorted(below, key=lambda p: p.A1)[:4]
-    guess, _ = extrapolate_to_zero_amplitude([p.A1 for p in low], [p.parameter for p in low])
+    guess = fit_hopf_end([p.A1 for p in below], [p.parameter for p in below]).parameter
     if not math.isfinite(guess):
-        guess = low[0].parameter if low else fold.parameter
+        guess = min(below, key=lambda p: p.A1).parameter if below else fold.parameter
     out.service, out.journal = _service(run, scfg, where)
     # the Hopf search on a service (an account) of its own on the same journal: with workers it runs beside the
     # fold's confirmation (the chains wait for both), and its costs are its own however it ran

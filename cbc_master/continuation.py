@@ -321,7 +321,7 @@ def certify(service: EvaluationService, parameter: float, A1: float, A0: float, 
     """Evaluate the accepted point and release the plant from both sides of it for the rig's
     certificate_periods (one batch)."""
     c = service.cfg.continuation
-    delta = max(c.certificate_delta * A1, c.certificate_delta_min)
+    delta = certificate_offset(service, A1)
     reqs = [EvalRequest(parameter, a, A0, omega, anchor=anchor, release=c.certificate_periods, keep_series=k,
                         harmonics=harmonics)
             for a, k in ((A1, keep_series), (max(A1 - delta, 0.0), False), (A1 + delta, False))]
@@ -515,9 +515,11 @@ def solve_point(service: EvaluationService, prob: Problem, corrector: Corrector,
 
 def certificate_offset(service: EvaluationService, A1: float) -> float:
     """Amplitude offset of the certificate's held orbits from the branch: large enough to stand out
-    of the noise, small enough for the linear regime."""
+    of the noise, small enough for the linear regime. The floor certificate_delta_min shrinks with A1
+    below [measure] small_amplitude: near a Hopf point a fixed floor is a large part of the orbit
+    (1e-3 rad was 5-16 % of A1 on the tyre's last three points and put their chords up to 1.8 % low)."""
     c = service.cfg.continuation
-    return max(c.certificate_delta * A1, c.certificate_delta_min)
+    return max(c.certificate_delta * A1, c.certificate_delta_min * service.cfg.measure.floor_scale(A1))
 
 
 def enter_unstable_branch(service: EvaluationService, stable: PointRecord, walk_step: float, half_width: float,
@@ -785,6 +787,38 @@ def _fold_tip(service: EvaluationService, a: PointRecord, b: PointRecord, anchor
     return tip
 
 
+#: a release runs until a departure at the last measured exponent has grown by e^RELEASE_GROWTH (see release_periods)
+RELEASE_GROWTH = 0.5
+
+
+def release_periods(service: EvaluationService, history: list[PointRecord]) -> float:
+    """Open-loop periods of a step's releases: the rig's certificate_periods, longer where the branch's last
+    measured exponent is small (up to 10x). Why: towards a Hopf point the exponent tends to zero with A1 (the
+    tyre: +0.64 1/s at A1 = 0.11 rad, +0.06 at 7e-4), so in a fixed number of periods a release from a small
+    offset hardly departs and every certificate there fell back to extra releases (4 evaluations a point)."""
+    c = service.cfg.continuation
+    for p in reversed(history):  # the last measured exponent (a stiff point has none)
+        lam, om = p.exponent, p.omega
+        if math.isfinite(lam) and lam > 0 and math.isfinite(om) and om > 0:
+            return min(max(c.certificate_periods, RELEASE_GROWTH * om / (2 * math.pi * lam)), 10 * c.certificate_periods)
+    return c.certificate_periods
+
+
+def too_slow_to_certify(service: EvaluationService, pt: PointRecord) -> bool:
+    """Would the releases of the next point need more than the longest release (10 x certificate_periods)?
+    Why stop there: a certificate whose releases hardly depart says "within noise" at best, and at worst
+    reads a slow drift of the hold as a return (the example Hopf oscillator at A1 = 0.005, exponent 2e-4 1/s:
+    labelled stable). Towards a smooth Hopf point the exponent falls like A1^2, so the branch ends there."""
+    lam = pt.exponent
+    if not (math.isfinite(lam) and lam > 0 and math.isfinite(pt.omega) and pt.omega > 0):
+        return False
+    return RELEASE_GROWTH * pt.omega / (2 * math.pi * lam) > 10 * service.cfg.continuation.certificate_periods
+
+
+#: a descent step lowers the amplitude to no less than this fraction of the last point's (see trace)
+DESCENT_RATIO = 0.5
+
+
 def trace(service: EvaluationService, start: list[PointRecord], direction: int, A1_step: float, A1_min: float,
           A1_max: float, half_width: float, anchor_time: float, corrector: Corrector | None = None,
           max_points: int = 60, on_point: Callable[[PointRecord], None] | None = None,
@@ -821,8 +855,17 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             # the held orbit moves off the branch by less than its target (the more, the more the orbit
             # attracts): scale the bracket by what the last bracket achieved
             offset = delta / reach if reach else _geometric_offset(pts, half_width, A1_step, delta)
-            prob = _line_problem(pts, ds, half_width, A1_step, anchor, K, offset,
-                                 service.cfg.continuation.bracket_floor)
+            floor = service.cfg.continuation.bracket_floor * service.cfg.measure.floor_scale(last.A1)
+            prob = _line_problem(pts, ds, half_width, A1_step, anchor, K, offset, floor)
+            lowest = max(DESCENT_RATIO * last.A1, A1_min)
+            if prob.at(prob.centre)[1] < lowest and last.A1 > 1.25 * A1_min:
+                # towards a Hopf point the branch flattens onto the parameter axis: shorten the step until
+                # the amplitude at most halves (and lands on A1_min rather than below it)
+                for _ in range(20):
+                    ds *= 0.7
+                    prob = _line_problem(pts, ds, half_width, A1_step, anchor, K, offset, floor)
+                    if prob.at(prob.centre)[1] >= lowest:
+                        break
         else:
             A1t = last.A1_target + direction * A1_step
             if len(pts) >= 2 and pts[-1].A1_target != pts[-2].A1_target:
@@ -840,8 +883,9 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             reason = f"{service.cfg.parameter} left [{win_lo:.4g}, {win_hi:.4g}] ({p_pred:.4g})"
             break
         # the bracket's releases cannot move a stiff orbit: hold only, and release it on its side
-        release = 0.0 if stiff else service.cfg.continuation.certificate_periods
-        prob = replace(prob, release=release)
+        release = 0.0 if stiff else release_periods(service, pts)
+        refine_below = service.cfg.continuation.refine_below
+        prob = replace(prob, release=release, refine=A_pred < refine_below)
         sol = corrector.solve(service, prob)
         if sol is None and prob.unknown == "line" and ds > 0.3:
             ds *= 0.5
@@ -879,6 +923,7 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
                     on_point(tip)
         elif after_fold:
             after_fold += 1
+        descending = direction < 0 and pt.A1 < pts[-1].A1
         pts.append(pt)
         new.append(pt)
         c0 = service.cost.copy()
@@ -887,6 +932,11 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             on_point(pt)
         if after_fold > points_after_fold:
             reason = f"{points_after_fold} points past the fold"
+            break
+        if descending and too_slow_to_certify(service, pt):
+            reason = (f"the orbit's exponent ({pt.exponent:.3g} 1/s at A1={pt.A1:.4g}) is too small for a release of "
+                      f"{10 * service.cfg.continuation.certificate_periods:g} periods to certify the next, smaller one "
+                      "(near a smooth Hopf point the exponent falls like A1^2)")
             break
     return new, reason
 

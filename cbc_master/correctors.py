@@ -42,6 +42,7 @@ class Problem:
     direction: tuple[float, float] = (0.0, 0.0)  # (d parameter, d A1) per unit x, for "line"
     offset: float = 0.0           # bracket half-width in the unknown (BracketCorrector; 0: a quarter of half_width)
     release: float = 0.0          # BracketCorrector: release each hold for this many periods (the certificate)
+    refine: bool = False          # BracketCorrector: a third hold (no release) at the chord's root places the root
 
     @property
     def centre(self) -> float:
@@ -399,6 +400,24 @@ class BracketCorrector(Corrector):
         return [(float(x), r, self.phi(problem.at(x)[1], r) if r.settled else float("nan"))
                 for x, r in zip(xs, service.evaluate(reqs))]
 
+    def _refined(self, service: EvaluationService, problem: Problem, a: tuple, b: tuple, root: float, note: str):
+        """A hold at the chord's root, then the root of the parabola through the three values of Phi, and the
+        orbit interpolated between the hold and the end of the bracket on the other side of that root.
+        Why: where Phi bends on the orbit's own scale (a small orbit near a Hopf point: the tyre's Phi has a
+        relative curvature of about 1.5 / A1) the chord's root is off by about 0.75 x the product of the two
+        relative offsets, 0.2 % at the certificate's 3-5 %; the third value removes that bend. Returns the
+        new (a, b, w, root, note); the chord's where the hold does not settle."""
+        (x, r, f), = self._evaluate(service, replace(problem, release=0.0), [root])
+        if not math.isfinite(f):
+            return a, b, a[2] / (a[2] - b[2]), root, note + "; refining hold unsettled, chord root kept"
+        c = (x, r, f)
+        better = _parabola_root([a, b, c], a, b, root)
+        lo, hi = (c, b) if f != 0 and (f > 0) == (a[2] > 0) else (a, c)  # c replaces the end of its own sign
+        if not min(lo[0], hi[0]) <= better <= max(lo[0], hi[0]):
+            better = lo[0] + lo[2] / (lo[2] - hi[2]) * (hi[0] - lo[0]) if lo[2] != hi[2] else x
+        w = (better - lo[0]) / (hi[0] - lo[0]) if hi[0] != lo[0] else 0.0
+        return lo, hi, w, better, note + f"; refined by a hold at the chord's root (root moved {better - root:+.3g})"
+
     def solve(self, service: EvaluationService, problem: Problem) -> Solution | None:
         lo_b, hi_b = problem.bounds
         c = problem.centre
@@ -419,9 +438,11 @@ class BracketCorrector(Corrector):
                     done += self._evaluate(service, problem, [max(guess - h, a[0]), min(guess + h, b[0])])
                     continue
                 err = fit_root([(a[0], a[1]), (b[0], b[1])], self._phi_of(problem), self.sem)
+                note = f"bracket, {len(done)} evaluations, root interpolated at w={w:.3f}"
+                if problem.refine:
+                    a, b, w, root, note = self._refined(service, problem, a, b, root, note)
                 return Solution(root, self.name, [(e[0], e[2]) for e in ok], len(done) - len(ok),
-                                f"bracket, {len(done)} evaluations, root interpolated at w={w:.3f}",
-                                bracket=((a[0], a[1]), (b[0], b[1]), w),
+                                note, bracket=((a[0], a[1]), (b[0], b[1]), w),
                                 released=[(e[0], e[1]) for e in done],
                                 value_err=err.x_err if err else math.nan, A1_err=err.A1_err if err else math.nan)
             if len(done) >= (3 if problem.unknown == "line" else self.max_evals) or len(ok) < 2:

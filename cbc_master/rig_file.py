@@ -227,6 +227,12 @@ class OnOrbitStart(Section):
 class MeasureSettings(Section):
     """Steady-state gate and time-outs of closed-loop evaluations (see measure.py)."""
 
+    def floor_scale(self, A1: float) -> float:
+        """Factor on the absolute amplitude floors at amplitude A1: min(1, A1 / small_amplitude), 1 when off."""
+        if not self.small_amplitude or not math.isfinite(A1):
+            return 1.0
+        return min(1.0, abs(A1) / self.small_amplitude)
+
     window: Annotated[int, Ge(2), Le(100)] = _unit("periods", "periods per averaging window", default=4)
     tol_amplitude: Positive = _unit("angle", "settled when window means of A1, A0 change less than this",
                                     default=2e-4)
@@ -241,6 +247,11 @@ class MeasureSettings(Section):
     sem_relative: Annotated[float, Strict(), Field(allow_inf_nan=False), Ge(0), Le(1)] = _unit(
         "1", "noisy rigs: once settled, measure on until the standard error of the mean A1 is below this "
              "fraction of A1 (or max_time); 0: the gate's window only", default=0.0)
+    small_amplitude: NonNegative = _unit(
+        "angle", "below this A1 the gate's tolerance (tol_amplitude + tol_relative A1), [continuation] "
+                 "certificate_delta_min and bracket_floor scale with A1 (x A1 / small_amplitude), so a small orbit near "
+                 "a Hopf point is held and certified as closely, relative to its size, as one of this amplitude (0: "
+                 "off; a noisy rig keeps its floors above the noise)", default=0.0)
     rate_hysteresis: NonNegative = _unit("rate", "noisy rigs: a period starts at an upward zero crossing of the "
                                          "measured rate only after the rate has been below minus this since the "
                                          "last one (noise crosses zero many times)", default=0.0)
@@ -359,6 +370,10 @@ class Continuation(Section):
         "1", "smallest half-width of a pseudo-arclength step's bracket, fraction of the step: smaller puts "
              "the chord's root closer where A1 is small next to the step (near a Hopf point), larger keeps "
              "the held orbits out of a noisy rig's noise", default=0.05)
+    refine_below: NonNegative = _unit(
+        "angle", "corrector bracket: below this A1 a third hold at the chord's root places each point (one more "
+                 "evaluation there): near a Hopf point Phi bends on the orbit's own scale and the chord's root lies "
+                 "about 0.2 % low (0: two holds everywhere)", default=0.0)
     target_harmonics: Annotated[int, Strict(), Ge(0), Le(20)] = _unit(
         "", "corrector regression: harmonics of the shape-matched target (more follow non-circular orbits "
             "better; on a noisy rig the high ones are noise)", default=2)

@@ -30,7 +30,7 @@ from .rig import RigConfig, RigError
 from .rig_file import UsageProblems
 from .run import run_trace, stderr_progress
 from .service import EvaluationService, start_workers
-from .study_common import (LinearBoundary, branch_order, ensure_fmu, extrapolate_to_zero_amplitude, git_commit,
+from .study_common import (LinearBoundary, branch_order, ensure_fmu, fit_hopf_end, git_commit,
                            interp, separatrices, unstable_side, with_sections)
 
 
@@ -142,8 +142,7 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
     cbc = [p for p in points if p.branch == "cbc"]
     fold_pt = min(unstable, key=lambda p: p.parameter) if unstable else None
     lowest = min(unstable, key=lambda p: p.A1) if unstable else None
-    low = sorted(unstable, key=lambda p: p.A1)[:4]
-    V0, V0_poly = extrapolate_to_zero_amplitude([p.A1 for p in low], [p.parameter for p in low])
+    hopf_end = fit_hopf_end([p.A1 for p in unstable], [p.parameter for p in unstable])
     full_key = regions["full"] if regions else None
     first_full = None
     if full_key:
@@ -155,7 +154,10 @@ def reproduce(rig_path: str | Path, out: str | Path, quick: bool = False, resume
         "fold_cbc": fold_cbc, "fold_A1": fold_pt.A1 if fold_pt else math.nan,
         "lowest_unstable_A1": lowest.A1 if lowest else math.nan,
         "lowest_unstable_parameter": lowest.parameter if lowest else math.nan,
-        "extrapolated_zero_amplitude": V0, "extrapolated_zero_amplitude_polynomial": V0_poly,
+        "extrapolated_zero_amplitude": hopf_end.parameter, "hopf_end_exponent": hopf_end.exponent,
+        "hopf_end_measured_exponent": hopf_end.measured_exponent, "hopf_end_points": hopf_end.points,
+        "hopf_end_by_form": {f"{k:g}": v for k, v in hopf_end.by_form.items()},
+        "hopf_end_form": hopf_end.describe(cfg.parameter) if hopf_end.points else "",
         "separatrix": sep,
         "first_full_sliding": None if first_full is None else {"parameter": first_full.parameter,
                                                                 "A1": first_full.A1},
@@ -202,11 +204,11 @@ def _report(cfg: RigConfig, n: dict, points: list[PointRecord], scale: float, un
          f"A1 = {f(scale * n['lowest_unstable_A1'])} {unit} at {P} = {f(n['lowest_unstable_parameter'], 5)} "
          f"({f(100 * n['lowest_unstable_A1'] / n['fold_A1'], 3)} % of the fold amplitude)",
          seed.get("near_hopf", "")),
-        ("unstable branch extrapolated to zero amplitude (V = V0 + c1 sqrt(A1) + c2 A1 through the 4 lowest "
-         "points; a quadratic in A1 for contrast)",
-         f"{P}0 = {f(n['extrapolated_zero_amplitude'], 5)} ({f(100 * (n['extrapolated_zero_amplitude'] / n['V_cr'] - 1), 2)}"
-         f" % from {P}_cr); quadratic: {f(n['extrapolated_zero_amplitude_polynomial'], 5)}", "the branch emerges at a "
-         "shallow angle (Sect. 5)"),
+        (f"unstable branch extrapolated to zero amplitude ({n['hopf_end_form'] or 'too few points'}; the other "
+         "forms for contrast)",
+         f"{P}0 = {f(n['extrapolated_zero_amplitude'], 5)} ({f(100 * (n['extrapolated_zero_amplitude'] / n['V_cr'] - 1), 3)}"
+         f" % from {P}_cr); " + ", ".join(f"A1^{k}: {f(v, 5)}" for k, v in n["hopf_end_by_form"].items()),
+         "the branch emerges at a shallow angle (Sect. 5)"),
         ("cost per CBC point", f"{f(n['evals_per_point'], 3)} evaluations, {f(n['sim_per_point'], 3)} s simulated, "
                                f"{f(n['wall_per_point'], 3)} s wall", seed.get("cost", "")),
     ]

@@ -31,7 +31,7 @@ from .rig_file import FMUProblems, expand_placeholders
 from .service import EvaluationService
 
 __all__ = ["SOURCE_SUFFIXES", "SECTIONS", "LinearBoundary", "ReportSection", "branch_order", "ensure_fmu",
-           "extrapolate_to_zero_amplitude", "git_commit", "interp", "replace_section", "resolve_argument", "separatrices", "unstable_side",
+           "HopfEnd", "fit_hopf_end", "git_commit", "interp", "replace_section", "resolve_argument", "separatrices", "unstable_side",
            "update_report", "with_sections"]
 
 
@@ -143,18 +143,67 @@ def interp(points: list[PointRecord], parameter: float, attr: str) -> float:
     return float(np.interp(parameter, xs, [getattr(p, attr) for p in pts]))
 
 
-def extrapolate_to_zero_amplitude(A: list[float], V: list[float]) -> tuple[float, float]:
-    """Parameter at zero amplitude from the lowest branch points: (sqrt model, quadratic in A).
+#: normal forms of the branch's approach to a Hopf point, V - V_H ~ A1^p: a smooth Hopf point (p = 2), a
+#: nonlinearity of order |A| A (p = 1), and the tyre's rear sliding region growing like sqrt(A1), a tyre
+#: force nonlinear at order A^(3/2), so lambda(V) A ~ c A^(3/2) gives A ~ (V_cr - V)^2 (p = 1/2)
+HOPF_FORMS = (0.5, 1.0, 2.0)
 
-    Why sqrt(A): at small amplitude the rear sliding region grows like sqrt(A), so the nonlinear
-    part of the tyre force is of order A^(3/2), and the amplitude equation lambda(V) A ~ c A^(3/2)
-    gives A ~ (V_cr - V)^2, i.e. V = V_cr + c1 sqrt(A) + c2 A. The quadratic is shown for contrast.
-    """
-    if len(A) < 3:
-        return math.nan, math.nan
-    a, v = np.asarray(A), np.asarray(V)
-    sqrt_model = np.linalg.lstsq(np.column_stack([np.ones_like(a), np.sqrt(a), a]), v, rcond=None)[0][0]
-    return float(sqrt_model), float(np.polyval(np.polyfit(a, v, 2), 0.0))
+
+@dataclass
+class HopfEnd:
+    """The unstable branch's end at zero amplitude, V = V0 + c1 A1^p + c2 A1^(2p) through the lowest points, p
+    the normal form nearest to the exponent the points themselves show (`measured_exponent`, from
+    V = V0 + c A1^q with q free)."""
+
+    parameter: float
+    exponent: float
+    measured_exponent: float
+    points: int
+    by_form: dict[float, float]   # V0 of each normal form, for contrast
+
+    def describe(self, name: str) -> str:
+        return (f"{name} - {name}0 ~ A1^{self.exponent:g} (fitted exponent {self.measured_exponent:.3f}, the nearest "
+                f"normal form of {', '.join(f'{p:g}' for p in HOPF_FORMS)}), "
+                f"{name} = {name}0 + c1 A1^{self.exponent:g} + c2 A1^{2 * self.exponent:g} through the {self.points} "
+                "lowest points")
+
+
+NO_HOPF_END = HopfEnd(math.nan, math.nan, math.nan, 0, {})
+
+
+def _form_fit(a: np.ndarray, v: np.ndarray, p: float, terms: int) -> tuple[float, float]:
+    """(V0, residual sum of squares) of V = V0 + sum_k c_k A^(k p), k = 1..terms, least squares."""
+    X = np.column_stack([np.ones_like(a)] + [a ** (k * p) for k in range(1, terms + 1)])
+    c = np.linalg.lstsq(X, v, rcond=None)[0]
+    r = v - X @ c
+    return float(c[0]), float(r @ r)
+
+
+def fit_hopf_end(A: list[float], V: list[float], n: int = 5) -> HopfEnd:
+    """The branch's Hopf end from its `n` lowest points (A1 > 0): the exponent measured, the normal form
+    chosen by it, its two-term expansion's V0. Why measured: the order of the branch's approach depends on
+    the plant (the tyre's is not the smooth Hopf point's A1^2), and a form that does not fit it extrapolates
+    wrongly (the quadratic in A1 gave 1.825 m/s on the tyre, -2.5 %). Fewer than 4 points: nan."""
+    pts = sorted((a, v) for a, v in zip(A, V) if a > 0 and math.isfinite(a) and math.isfinite(v))[:n]
+    if len(pts) < 4:
+        return NO_HOPF_END
+    a, v = np.array([x for x, _ in pts]), np.array([y for _, y in pts])
+    # the exponent q of V = V0 + c A^q: scan, then refine the best by golden section
+    qs = np.linspace(0.2, 3.0, 57)
+    rss = [_form_fit(a, v, q, 1)[1] for q in qs]
+    i = int(np.argmin(rss))
+    lo, hi = qs[max(i - 1, 0)], qs[min(i + 1, len(qs) - 1)]
+    g = (math.sqrt(5) - 1) / 2
+    for _ in range(40):
+        x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+        if _form_fit(a, v, x1, 1)[1] <= _form_fit(a, v, x2, 1)[1]:
+            hi = x2
+        else:
+            lo = x1
+    q = 0.5 * (lo + hi)
+    p = min(HOPF_FORMS, key=lambda f: abs(math.log(q / f)))
+    by_form = {f: _form_fit(a, v, f, 2)[0] for f in HOPF_FORMS}
+    return HopfEnd(by_form[p], p, float(q), len(pts), by_form)
 
 
 # ---- the open-loop separatrix experiment ------------------------------------------------------------

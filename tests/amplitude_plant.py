@@ -24,7 +24,7 @@ import numpy as np
 
 from cbc_master.evaluation import EvalResult
 from cbc_master.records import make_point
-from cbc_master.rig_file import Continuation
+from cbc_master.rig_file import Continuation, MeasureSettings
 from cbc_master.service import Cost
 
 PERIOD = 2 * math.pi   # omega = 1
@@ -73,7 +73,8 @@ class AmplitudePlant:
     seen: list = field(default_factory=list)
 
     def __post_init__(self):
-        self.cfg = SimpleNamespace(parameter="mu", parameter_range=(-1.0, 0.5), continuation=self.continuation)
+        self.cfg = SimpleNamespace(parameter="mu", parameter_range=(-1.0, 0.5), continuation=self.continuation,
+                                   measure=MeasureSettings())
 
     def mu_of(self, A: float) -> float:
         return branch_mu(A) if self.corner is None else corner_mu(A, *self.corner)
