@@ -164,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="where a hold does not settle at --tighten (full-sliding orbits never settle exactly), "
                          "try this factor (0: no second try)")
     ap.add_argument("--below", type=float, metavar="A1", help="only the points with A1 below this")
+    ap.add_argument("--above", type=float, metavar="A1", help="only the points with A1 above this")
     ap.add_argument("--near-fold", type=int, metavar="K", help="only the K points nearest the fold's speed")
     ap.add_argument("--only-over", type=float, metavar="PCT",
                     help="only the points where BRANCH and OLD differ by more than PCT percent (plus every 4th)")
@@ -213,7 +214,8 @@ def main(argv: list[str] | None = None) -> int:
                 a_old = interpolate(*curve, p["parameter"]) if curve else math.nan
                 if args.only_over is not None and not (abs(100 * (p["A1"] / a_old - 1)) > args.only_over or i % 4 == 0):
                     continue
-                if args.below is not None and not p["A1"] < args.below:
+                if (args.below is not None and not p["A1"] < args.below) or \
+                        (args.above is not None and not p["A1"] > args.above):
                     continue
                 ref, how = reference_A1(service, p, anchor_time)
                 if how.startswith("unsettled") and fallback is not None:

@@ -343,7 +343,9 @@ class Continuation(Section):
 
     start: Finite = _unit("parameter", "where the unstable branch is entered (a point of the open-loop sweep)")
     A1_step: Positive = _unit("angle", "target-amplitude step")
-    A1_min: Positive = _unit("angle", "stop the descent towards the Hopf point here")
+    A1_min: Positive = _unit("angle", "stop the descent towards the Hopf point here (its steps at most halve A1 and "
+                             "end on A1_min; it also ends where the exponent is too small for a release of 10 x "
+                             "certificate_periods to certify the next point)")
     A1_max: Positive | None = _unit("angle", "stop the ascent here (default 1.1 x largest stable A1 of the open-loop sweep, so the trace then waits for the sweep instead of running beside it)", default=None)
     dV: Positive = _unit("parameter", "half-width of the parameter mesh")
     dA: Positive = _unit("angle", "half-width of the amplitude mesh (branch entry)")
