@@ -767,13 +767,18 @@ def _geometric_offset(history: list[PointRecord], sp: float, sA: float, delta: f
 
 
 def _fold_tip(service: EvaluationService, a: PointRecord, b: PointRecord, anchor: Anchor, corrector: Corrector,
-              bounds: tuple[float, float], c0: Cost, progress: Progress) -> PointRecord | None:
+              bounds: tuple[float, float], c0: Cost, progress: Progress, before: PointRecord | None = None) -> PointRecord | None:
     """One more point where the branch turned between a and b (the parameter went one way, then
     the other): the parameter at the target amplitude between theirs, bracketed from the smaller of
     their parameters. Why: a pseudo-arclength step passes the tip of a sharp fold (the tyre's
     full-sliding corner) rather than landing on it; this locates the fold for a few evaluations.
-    None if there is no root there (the mid amplitude is beyond the tip)."""
+    Where the amplitude turned as well (`before`, a, b: up, then down; the tyre's corner, whose tip is
+    the largest amplitude of the branch) the tip lies above both: the target is half their difference
+    above the larger (the mid amplitude put the tyre's tip point on the unstable side, 0.2 % above the
+    fold). None if there is no root there (the amplitude is beyond the tip)."""
     A_mid = 0.5 * (a.A1_target + b.A1_target)
+    if before is not None and (a.A1_target - before.A1_target) * (b.A1_target - a.A1_target) < 0:
+        A_mid = max(a.A1_target, b.A1_target) + 0.5 * abs(a.A1_target - b.A1_target)
     p_min = min(a.parameter, b.parameter)
     width = max(abs(b.parameter - a.parameter), 1e-3 * abs(p_min) + 1e-9)
     prob = Problem("parameter", p_min, A_mid, width, a.A0, a.omega, anchor, bounds, corrector.harmonics,
@@ -847,6 +852,8 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
     c0 = service.cost.copy()  # a point's cost includes its failed attempts
     reach = 0.0               # departure from the branch per unit of bracket half-width, last bracket
     stiff: int | None = None  # the last point was a stiff orbit, decided by a release on this side
+    kappa = math.nan          # Phi's bend relative to the orbit, measured at the last refined point
+    last_refined: bool | None = None  # the last point lay below refine_below: was it refined?
     while len(new) < max_points:
         last = pts[-1]
         anchor = Anchor(last.parameter, last.A1_target, last.A0, last.omega, anchor_time, K)
@@ -884,8 +891,10 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             break
         # the bracket's releases cannot move a stiff orbit: hold only, and release it on its side
         release = 0.0 if stiff else release_periods(service, pts)
-        refine_below = service.cfg.continuation.refine_below
-        prob = replace(prob, release=release, refine=A_pred < refine_below)
+        # below refine_below every other point gets a third hold; the ones between carry its measured bend
+        small = A_pred < service.cfg.continuation.refine_below
+        refine = small and (last_refined is not True or not math.isfinite(kappa))
+        prob = replace(prob, release=release, refine=refine, curvature=kappa if small and not refine else math.nan)
         sol = corrector.solve(service, prob)
         if sol is None and prob.unknown == "line" and ds > 0.3:
             ds *= 0.5
@@ -905,6 +914,9 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
             reason = f"no root near {service.cfg.parameter}={p_pred:.5g}, A1_target={A_pred:.5g}"
             break
         pt, stiff = _accept(service, prob, sol, pts, corrector, anchor, c0, sol.note, stiff or 0)
+        if prob.refine and math.isfinite(sol.curvature):
+            kappa = sol.curvature
+        last_refined = prob.refine if small else None
         progress(f"CBC point {service.cfg.parameter}={pt.parameter:.5g} A1_target={pt.A1_target:.5g} A1={pt.A1:.5g} "
                  f"{pt.stability} (exponent {pt.exponent:+.3g} 1/s; {pt.evaluations} evaluations, "
                  f"{pt.sim_time:.0f} s simulated)"
@@ -915,7 +927,8 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
         if turned:
             progress(f"the parameter turned: fold near {service.cfg.parameter}={pts[-1].parameter:.5g}")
             after_fold = max(after_fold, 1)
-            tip = _fold_tip(service, pts[-1], pt, anchor, corrector, (lo, hi), service.cost.copy(), progress)
+            tip = _fold_tip(service, pts[-1], pt, anchor, corrector, (lo, hi), service.cost.copy(), progress,
+                            before=pts[-2])
             if tip is not None:
                 pts.append(tip)
                 new.append(tip)

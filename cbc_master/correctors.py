@@ -43,6 +43,8 @@ class Problem:
     offset: float = 0.0           # bracket half-width in the unknown (BracketCorrector; 0: a quarter of half_width)
     release: float = 0.0          # BracketCorrector: release each hold for this many periods (the certificate)
     refine: bool = False          # BracketCorrector: a third hold (no release) at the chord's root places the root
+    curvature: float = math.nan   # BracketCorrector, not refining: Phi's relative bend measured at an earlier point
+                                  # (Solution.curvature), which corrects the chord's root instead of a third hold
 
     @property
     def centre(self) -> float:
@@ -78,6 +80,8 @@ class Solution:
     value_err: float = math.nan   # standard error of the unknown's value from the measurement noise
     A1: float = math.nan          # the orbit's A1 at the root, where fitted (RegressionCorrector; else nan)
     A1_err: float = math.nan      # its standard error
+    curvature: float = math.nan   # BracketCorrector with refine: Phi's bend relative to the orbit, kappa =
+                                  # (Phi'' / 2 Phi') A1 in amplitude (see BracketCorrector._bend)
 
 
 def poly_root(xs: np.ndarray, ys: np.ndarray, centre: float, lo: float, hi: float, degree: int = 3) -> float | None:
@@ -400,6 +404,32 @@ class BracketCorrector(Corrector):
         return [(float(x), r, self.phi(problem.at(x)[1], r) if r.settled else float("nan"))
                 for x, r in zip(xs, service.evaluate(reqs))]
 
+    @staticmethod
+    def _per_unknown(problem: Problem) -> float:
+        """Amplitude per unit of the unknown (0 where the unknown is the parameter)."""
+        return {"parameter": 0.0, "amplitude": 1.0, "line": problem.direction[1]}[problem.unknown]
+
+    def _bend(self, problem: Problem, a: tuple, b: tuple, chord: float, root: float) -> float:
+        """kappa from a refined point: the chord's root lies at chord - root = -(q/k) (x_a - root)(x_b - root)
+        for Phi = k (x - root) + q (x - root)^2, and kappa = (q/k) A1 / (dA1/dx), dimensionless, so that it
+        carries to the next, smaller orbit (on the tyre's descent it changes little from point to point)."""
+        dadx = self._per_unknown(problem)
+        A = problem.at(root)[1]
+        prod = (a[0] - root) * (b[0] - root)
+        if not dadx or not prod or not A > 0:
+            return math.nan
+        return -(chord - root) / prod * A / dadx
+
+    def _bent_chord(self, problem: Problem, a: tuple, b: tuple, chord: float) -> float:
+        """The chord's root corrected by a bend kappa measured at an earlier point (problem.curvature)."""
+        dadx = self._per_unknown(problem)
+        A = problem.at(chord)[1]
+        if not (math.isfinite(problem.curvature) and dadx and A > 0):
+            return chord
+        q_over_k = problem.curvature * dadx / A
+        x = chord + q_over_k * (a[0] - chord) * (b[0] - chord)
+        return min(max(x, min(a[0], b[0])), max(a[0], b[0]))
+
     def _refined(self, service: EvaluationService, problem: Problem, a: tuple, b: tuple, root: float, note: str):
         """A hold at the chord's root, then the root of the parabola through the three values of Phi, and the
         orbit interpolated between the hold and the end of the bracket on the other side of that root.
@@ -439,12 +469,21 @@ class BracketCorrector(Corrector):
                     continue
                 err = fit_root([(a[0], a[1]), (b[0], b[1])], self._phi_of(problem), self.sem)
                 note = f"bracket, {len(done)} evaluations, root interpolated at w={w:.3f}"
+                kappa = math.nan
                 if problem.refine:
+                    chord, a0, b0 = root, a, b
                     a, b, w, root, note = self._refined(service, problem, a, b, root, note)
+                    kappa = self._bend(problem, a0, b0, chord, root)
+                elif math.isfinite(problem.curvature):
+                    bent = self._bent_chord(problem, a, b, root)
+                    w = (bent - a[0]) / (b[0] - a[0])
+                    note += f"; chord root moved {bent - root:+.3g} by the bend kappa = {problem.curvature:.3g} measured before"
+                    root = bent
                 return Solution(root, self.name, [(e[0], e[2]) for e in ok], len(done) - len(ok),
                                 note, bracket=((a[0], a[1]), (b[0], b[1]), w),
                                 released=[(e[0], e[1]) for e in done],
-                                value_err=err.x_err if err else math.nan, A1_err=err.A1_err if err else math.nan)
+                                value_err=err.x_err if err else math.nan, A1_err=err.A1_err if err else math.nan,
+                                curvature=kappa)
             if len(done) >= (3 if problem.unknown == "line" else self.max_evals) or len(ok) < 2:
                 break  # on a line one secant step only: a miss there is cheaper to retry shorter
             (x0, _, f0), (x1, _, f1) = sorted(ok, key=lambda e: abs(e[2]))[:2]

@@ -412,20 +412,14 @@ def run_trace(cfg: RigConfig, fmu: str | Path, out: str | Path, resume: bool = F
                 A1_max = c.A1_max
                 if A1_max is None:  # the default bound comes from the sweep: wait for it (deterministic)
                     A1_max = 1.1 * max((p.A1 for p in sweep.result()[0]), default=math.inf)
-                down: list[PointRecord] = []
                 for direction, name in ((-1, "down"), (+1, "up")):
                     ol = cfg.openloop
-                    # the way up starts with a pseudo-arclength step along the secant from the first point down
-                    # through the start (a step of the parameter alone, with no slope to predict it, cost 5)
-                    first = [down[0], p0] if direction > 0 and down and c.arclength else [p0]
-                    new, why = trace(service, first, direction, c.A1_step, c.A1_min, A1_max, c.dV,
+                    new, why = trace(service, [p0], direction, c.A1_step, c.A1_min, A1_max, c.dV,
                                      c.anchor_time, corrector, max_points=n, progress=progress,
                                      arclength=c.arclength, parameter_window=(ol.down_to, ol.up_to),
                                      points_after_fold=10**9 if c.points_after_fold is None else c.points_after_fold)
                     for i, p in enumerate(new, start=1):
                         p.seq = direction * i
-                    if direction < 0:
-                        down = new
                     new_points += new
                     reasons[name] = why
                     progress(f"trace {name}: {why}")

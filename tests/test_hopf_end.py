@@ -6,6 +6,7 @@ p = 1/2, a smooth Hopf point's p = 2), a gate whose tolerance is known per ampli
 whose chord root is biased by a known curvature."""
 import math
 from dataclasses import dataclass, field
+from dataclasses import replace as replace_problem
 from types import SimpleNamespace
 
 import numpy as np
@@ -174,3 +175,20 @@ def test_the_c_examples_branch_ends_at_its_hopf_point(c_oscillator_fmus, tmp_pat
     p0, down, reason = _descent(cfg, c_oscillator_fmus["tunable"], tmp_path, (-0.9, 0.2))
     low = _check_smooth_hopf_end(p0, down, reason, -0.675)
     assert low[0].A1 < 0.06
+
+
+def test_the_bend_measured_by_a_third_hold_corrects_the_next_chord():
+    """Between refined points the chord's root is corrected by the bend kappa the last third hold measured
+    (two evaluations). kappa is relative to A1, so it carries to an orbit of another size when Phi bends on
+    the orbit's own scale: here q ~ 1 / A*, the tyre's descent in miniature."""
+    first = BentService(q=-0.16 / 0.004)
+    prob = Problem("amplitude", 1.8, 0.00405, 1e-3, 0.0, 20.0, None, (1e-4, 0.01), harmonics=6, offset=2e-4,
+                   refine=True)
+    sol = BracketCorrector().solve(first, prob)
+    assert math.isfinite(sol.curvature)
+    chord = BracketCorrector().solve(BentService(q=first.q), replace_problem(prob, refine=False))
+    carried = BentService(q=first.q)
+    sol2 = BracketCorrector().solve(carried, replace_problem(prob, refine=False, curvature=sol.curvature))
+    assert carried.cost.evaluations == 2 and "bend" in sol2.note
+    # first order in the bend (q/k times the offsets is 0.16 here, 0.05-0.1 on the tyre): a tenth of it is left
+    assert abs(sol2.value - 0.004) < 0.15 * abs(chord.value - 0.004)
