@@ -767,18 +767,13 @@ def _geometric_offset(history: list[PointRecord], sp: float, sA: float, delta: f
 
 
 def _fold_tip(service: EvaluationService, a: PointRecord, b: PointRecord, anchor: Anchor, corrector: Corrector,
-              bounds: tuple[float, float], c0: Cost, progress: Progress, before: PointRecord | None = None) -> PointRecord | None:
+              bounds: tuple[float, float], c0: Cost, progress: Progress) -> PointRecord | None:
     """One more point where the branch turned between a and b (the parameter went one way, then
     the other): the parameter at the target amplitude between theirs, bracketed from the smaller of
     their parameters. Why: a pseudo-arclength step passes the tip of a sharp fold (the tyre's
     full-sliding corner) rather than landing on it; this locates the fold for a few evaluations.
-    Where the amplitude turned as well (`before`, a, b: up, then down; the tyre's corner, whose tip is
-    the largest amplitude of the branch) the tip lies above both: the target is half their difference
-    above the larger (the mid amplitude put the tyre's tip point on the unstable side, 0.2 % above the
-    fold). None if there is no root there (the amplitude is beyond the tip)."""
+    None if there is no root there (the mid amplitude is beyond the tip)."""
     A_mid = 0.5 * (a.A1_target + b.A1_target)
-    if before is not None and (a.A1_target - before.A1_target) * (b.A1_target - a.A1_target) < 0:
-        A_mid = max(a.A1_target, b.A1_target) + 0.5 * abs(a.A1_target - b.A1_target)
     p_min = min(a.parameter, b.parameter)
     width = max(abs(b.parameter - a.parameter), 1e-3 * abs(p_min) + 1e-9)
     prob = Problem("parameter", p_min, A_mid, width, a.A0, a.omega, anchor, bounds, corrector.harmonics,
@@ -927,8 +922,7 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
         if turned:
             progress(f"the parameter turned: fold near {service.cfg.parameter}={pts[-1].parameter:.5g}")
             after_fold = max(after_fold, 1)
-            tip = _fold_tip(service, pts[-1], pt, anchor, corrector, (lo, hi), service.cost.copy(), progress,
-                            before=pts[-2])
+            tip = _fold_tip(service, pts[-1], pt, anchor, corrector, (lo, hi), service.cost.copy(), progress)
             if tip is not None:
                 pts.append(tip)
                 new.append(tip)
