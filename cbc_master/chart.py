@@ -564,9 +564,10 @@ def start_slice(run: ChartRun, value: float) -> OpenSlice:
         return out
     below = unstable_part(ordered, fold)
     res.branch = res.shape = [_point_row(p) for p in below]
-    guess = fit_hopf_end([p.A1 for p in below], [p.parameter for p in below]).parameter
+    low = sorted(below, key=lambda p: p.A1)
+    guess = fit_hopf_end([p.A1 for p in low], [p.parameter for p in low]).parameter
     if not math.isfinite(guess):
-        guess = min(below, key=lambda p: p.A1).parameter if below else fold.parameter
+        guess = low[0].parameter if low else fold.parameter
     out.service, out.journal = _service(run, scfg, where)
     # the Hopf search on a service (an account) of its own on the same journal: with workers it runs beside the
     # fold's confirmation (the chains wait for both), and its costs are its own however it ran
