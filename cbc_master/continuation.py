@@ -798,10 +798,19 @@ def release_periods(service: EvaluationService, history: list[PointRecord]) -> f
     offset hardly departs and every certificate there fell back to extra releases (4 evaluations a point)."""
     c = service.cfg.continuation
     for p in reversed(history):  # the last measured exponent (a stiff point has none)
-        lam, om = p.exponent, p.omega
-        if math.isfinite(lam) and lam > 0 and math.isfinite(om) and om > 0:
-            return min(max(c.certificate_periods, RELEASE_GROWTH * om / (2 * math.pi * lam)), 10 * c.certificate_periods)
+        needed = _periods_to_depart(p)
+        if math.isfinite(needed):
+            return min(max(c.certificate_periods, needed), 10 * c.certificate_periods)
     return c.certificate_periods
+
+
+def _periods_to_depart(p: PointRecord) -> float:
+    """Periods in which a departure from the orbit grows by e^RELEASE_GROWTH at its measured exponent (nan
+    where the point has no positive exponent)."""
+    lam, om = p.exponent, p.omega
+    if math.isfinite(lam) and lam > 0 and math.isfinite(om) and om > 0:
+        return RELEASE_GROWTH * om / (2 * math.pi * lam)
+    return math.nan
 
 
 def too_slow_to_certify(service: EvaluationService, pt: PointRecord) -> bool:
@@ -809,10 +818,7 @@ def too_slow_to_certify(service: EvaluationService, pt: PointRecord) -> bool:
     Why stop there: a certificate whose releases hardly depart says "within noise" at best, and at worst
     reads a slow drift of the hold as a return (the example Hopf oscillator at A1 = 0.005, exponent 2e-4 1/s:
     labelled stable). Towards a smooth Hopf point the exponent falls like A1^2, so the branch ends there."""
-    lam = pt.exponent
-    if not (math.isfinite(lam) and lam > 0 and math.isfinite(pt.omega) and pt.omega > 0):
-        return False
-    return RELEASE_GROWTH * pt.omega / (2 * math.pi * lam) > 10 * service.cfg.continuation.certificate_periods
+    return _periods_to_depart(pt) > 10 * service.cfg.continuation.certificate_periods  # (nan: False)
 
 
 #: a descent step lowers the amplitude to no less than this fraction of the last point's (see trace)
@@ -832,7 +838,11 @@ def trace(service: EvaluationService, start: list[PointRecord], direction: int, 
     steps are pseudo-arclength steps in (parameter, amplitude), scaled by (half_width, A1_step),
     which pass folds in either coordinate; a failed step is retried at half length twice, then,
     at a corner, as a step of the parameter back the way it came with the amplitude unknown. The
-    trace stops `points_after_fold` points after the parameter has turned.
+    trace stops `points_after_fold` points after the parameter has turned. Towards a Hopf point a
+    step at most halves the amplitude and ends on A1_min; the descent also stops where the exponent
+    is too small to certify the next point (:func:`too_slow_to_certify`). Releases last as long as
+    the last exponent needs (:func:`release_periods`); below [continuation] refine_below every other
+    point gets a third hold and the ones between carry the bend it measured (BracketCorrector).
     Returns the new points and why the trace stopped.
     """
     corrector = corrector or make_corrector(DEFAULT_CORRECTOR)
