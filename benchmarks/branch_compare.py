@@ -23,9 +23,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def sides(doc: dict) -> tuple[list[dict], list[dict]]:
-    cbc = sorted((p for p in doc["points"] if p["branch"] == "cbc"), key=lambda p: p["seq"])
-    i = int(np.argmin([p["parameter"] for p in cbc]))
-    return cbc[: i + 1], cbc[i:]
+    """The CBC points of a branch document in the order traced (seq: from the Hopf end), split at the fold."""
+    return split_at_fold(sorted((p for p in doc["points"] if p["branch"] == "cbc"), key=lambda p: p["seq"]))
+
+
+def split_at_fold(ordered: list[dict]) -> tuple[list[dict], list[dict]]:
+    """Points along the branch split at the smallest parameter (the fold), which both halves keep."""
+    i = int(np.argmin([p["parameter"] for p in ordered]))
+    return ordered[: i + 1], ordered[i:]
 
 
 def load_branch(path: str | None) -> dict:

@@ -33,7 +33,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from branch_compare import interpolate, side_curve  # noqa: E402
+from branch_compare import interpolate, side_curve, split_at_fold  # noqa: E402
 
 TYRE_RIG = ROOT / "fmu_src" / "tyre_caster.rig.toml"
 HARMONICS = 6   # the bracket corrector's zero problem (cbc_master.correctors.BracketCorrector)
@@ -63,25 +63,16 @@ def cbc_points(doc: dict, slice_value: float | None) -> tuple[list[dict], tuple[
         return sorted(pts.values(), key=lambda p: p["A1"]), (doc["second_parameter"], s["value"])
     if slice_value is not None:
         raise ReferenceError("--slice is for a chart file; this is a branch file")
+    # seq orders them along the branch from the Hopf end (the way down has negative seq)
     pts = sorted((p for p in doc.get("points", []) if p.get("branch") == "cbc"), key=lambda p: p["seq"])
     if not pts:
         raise ReferenceError("the branch file has no CBC points")
-    return branch_order(pts), None
+    return pts, None
 
 
-def branch_order(pts: list[dict]) -> list[dict]:
-    """The points along the branch from the Hopf end (the trace runs down from its start, then up from it):
-    by A1 up to the start, then in the order traced."""
-    start = pts[0]
-    down = sorted((p for p in pts if p["seq"] <= start["seq"] or p["A1"] < start["A1"]), key=lambda p: p["A1"])
-    up = [p for p in pts if p not in down]
-    return down + up
-
-
-def split_at_fold(pts: list[dict]) -> list[tuple[str, list[dict]]]:
-    """The points along the branch (from the Hopf end) on each side of the lowest parameter."""
-    i = min(range(len(pts)), key=lambda k: pts[k]["parameter"])
-    return [("towards Hopf", pts[: i + 1]), ("past the fold", pts[i:])]
+def named_sides(pts: list[dict]) -> list[tuple[str, list[dict]]]:
+    """The points along the branch on each side of the fold, named."""
+    return list(zip(("towards Hopf", "past the fold"), split_at_fold(pts)))
 
 
 def tight_config(rig: Path, fmu: str, fixed: tuple[str, float] | None, tighten: float, max_time: float):
@@ -200,12 +191,12 @@ def main(argv: list[str] | None = None) -> int:
             (Path(tmp) / "fallback").mkdir()
             fallback = EvaluationService(fcfg, fcfg.fmu, Journal(Path(tmp) / "fallback" / "journal.jsonl"))
         anchor_time = cfg.continuation.anchor_time
-        old_sides = dict(split_at_fold(old)) if old else {}
+        old_sides = dict(named_sides(old)) if old else {}
         seen = set()
         if args.near_fold:
             low = min(p["parameter"] for p in pts)
             seen = {id(p) for p in sorted(pts, key=lambda p: p["parameter"] - low)[args.near_fold:]}
-        for name, side in split_at_fold(pts):
+        for name, side in named_sides(pts):
             curve = side_curve(old_sides[name]) if old else None
             for i, p in enumerate(side):
                 if id(p) in seen:

@@ -184,8 +184,8 @@ def steady_state(periods: list[PeriodStats], cfg: MeasureSettings) -> GateVerdic
     dA0 = abs(mean(last, "A0") - mean(prev, "A0"))
     om = mean(last, "omega")
     dom = abs(om - mean(prev, "omega")) / om
-    scale = cfg.floor_scale(mean(last, "A1")) if hasattr(cfg, "floor_scale") else 1.0  # small orbits: see floor_scale
-    tol = (cfg.tol_amplitude + cfg.tol_relative * mean(last, "A1")) * scale
+    A1 = mean(last, "A1")
+    tol = (cfg.tol_amplitude + cfg.tol_relative * A1) * cfg.floor_scale(A1)  # small orbits: see floor_scale
 
     def se(attr):  # standard error of the difference of the two window means
         if W < 2:
