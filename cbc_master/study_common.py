@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from .evaluation import EvalRequest
 from .records import PointRecord, write_atomic
@@ -188,22 +189,15 @@ def fit_hopf_end(A: list[float], V: list[float], n: int = 5) -> HopfEnd:
     if len(pts) < 4:
         return NO_HOPF_END
     a, v = np.array([x for x, _ in pts]), np.array([y for _, y in pts])
-    # the exponent q of V = V0 + c A^q: scan, then refine the best by golden section
+    # the exponent q of V = V0 + c A^q: a scan for the best neighbourhood, then a bounded minimisation in it
+    rss = lambda q: _form_fit(a, v, q, 1)[1]  # noqa: E731
     qs = np.linspace(0.2, 3.0, 57)
-    rss = [_form_fit(a, v, q, 1)[1] for q in qs]
-    i = int(np.argmin(rss))
-    lo, hi = qs[max(i - 1, 0)], qs[min(i + 1, len(qs) - 1)]
-    g = (math.sqrt(5) - 1) / 2
-    for _ in range(40):
-        x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
-        if _form_fit(a, v, x1, 1)[1] <= _form_fit(a, v, x2, 1)[1]:
-            hi = x2
-        else:
-            lo = x1
-    q = 0.5 * (lo + hi)
+    i = int(np.argmin([rss(q) for q in qs]))
+    q = float(minimize_scalar(rss, bounds=(qs[max(i - 1, 0)], qs[min(i + 1, len(qs) - 1)]), method="bounded",
+                              options={"xatol": 1e-9}).x)
     p = min(HOPF_FORMS, key=lambda f: abs(math.log(q / f)))
     by_form = {f: _form_fit(a, v, f, 2)[0] for f in HOPF_FORMS}
-    return HopfEnd(by_form[p], p, float(q), len(pts), by_form)
+    return HopfEnd(by_form[p], p, q, len(pts), by_form)
 
 
 # ---- the open-loop separatrix experiment ------------------------------------------------------------
